@@ -1,0 +1,17 @@
+//! commonfate-proto: the types every commonfate crate and the robot PC share, with no async,
+//! HTTP, database or ML dependencies (only serde, serde_json and thiserror).
+//!
+//! - [`mask`]: [`mask::Mask`], a row-major binary mask with area, COCO bbox, IoU, centroid,
+//!   principal-axis angle, connected components, crop/resize/paste and hole filling; and
+//!   [`mask::Rle`], compressed COCO RLE byte-identical to what pycocotools writes (checked
+//!   against fixtures generated with pycocotools in `tests/fixtures/`).
+//! - [`coco`]: COCO instances dataset/result types and the dataset directory layout
+//!   (`DIR/annotations.json`, `DIR/images/`).
+//! - [`wire`]: the HTTP JSON protocol between worker and server (DESIGN.md §3): segment
+//!   query/response, interaction metadata and records, and the one error shape.
+
+pub mod coco;
+pub mod mask;
+pub mod wire;
+
+pub use mask::{Mask, MaskError, Rle};

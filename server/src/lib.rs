@@ -1,0 +1,1 @@
+//! commonfate server: HTTP API, interaction store, labeling, model training and serving, evaluation.

@@ -1,0 +1,31 @@
+//! `commonfate`: one binary over the server, worker and simulator libraries.
+
+use clap::{Parser, Subcommand};
+
+/// Learning instance segmentation by interaction.
+#[derive(Debug, Parser)]
+#[command(name = "commonfate", version, about, long_about = None)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// The simulated tabletop world: COCO benchmark sets, previews, pick statistics.
+    Sim(commonfate_worker::sim::cli::SimArgs),
+}
+
+fn main() -> anyhow::Result<()> {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    let cli = Cli::parse();
+    match cli.command {
+        Command::Sim(args) => commonfate_worker::sim::cli::run(args),
+    }
+}
