@@ -14,6 +14,12 @@ struct Cli {
 enum Command {
     /// The simulated tabletop world: COCO benchmark sets, previews, pick statistics.
     Sim(commonfate_worker::sim::cli::SimArgs),
+    /// Run the server (interaction store, labeling, dataset API).
+    Serve(commonfate_server::cli::ServeArgs),
+    /// Export the self-labelled examples of a server data dir as a COCO directory.
+    Export(commonfate_server::cli::ExportArgs),
+    /// Benchmark ingest over HTTP on loopback (interactions/s, labeling ms per camera).
+    BenchIngest(commonfate_server::bench::BenchIngestArgs),
 }
 
 fn main() -> anyhow::Result<()> {
@@ -27,5 +33,8 @@ fn main() -> anyhow::Result<()> {
     let cli = Cli::parse();
     match cli.command {
         Command::Sim(args) => commonfate_worker::sim::cli::run(args),
+        Command::Serve(args) => commonfate_server::cli::serve(args),
+        Command::Export(args) => commonfate_server::cli::export(args),
+        Command::BenchIngest(args) => commonfate_server::bench::run(args),
     }
 }

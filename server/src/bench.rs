@@ -1,0 +1,223 @@
+//! `commonfate bench-ingest`: interactions per second over HTTP on loopback (labelled and
+//! committed), and labeling time per camera. Prints a table; asserts nothing.
+//!
+//! Without `--url` the bench starts the server in-process on 127.0.0.1:0 with a temporary
+//! data directory. Uploads are synthetic ([`crate::synth`]) scenes; each upload gets unique
+//! bytes (a PNG text chunk) so every image is hashed, decoded, labelled and written anew.
+
+use std::sync::Arc;
+use std::time::Instant;
+
+use anyhow::Context;
+use clap::Args;
+
+use crate::config::ServerConfig;
+use crate::label::{LabelConfig, label_camera};
+use crate::startup::Application;
+use crate::synth::{SynthInteraction, multipart_body, png_with_nonce};
+
+/// Arguments of `commonfate bench-ingest`.
+#[derive(Debug, Clone, Args)]
+pub struct BenchIngestArgs {
+    /// Interactions to upload.
+    #[arg(long, default_value_t = 300)]
+    pub n: u64,
+    /// Concurrent client connections.
+    #[arg(long, default_value_t = 4)]
+    pub concurrency: usize,
+    /// Cameras per interaction.
+    #[arg(long, default_value_t = 4)]
+    pub cameras: u32,
+    /// Image width.
+    #[arg(long, default_value_t = 430)]
+    pub width: u32,
+    /// Image height.
+    #[arg(long, default_value_t = 350)]
+    pub height: u32,
+    /// Server to upload to (e.g. http://127.0.0.1:8080); default: an in-process server.
+    #[arg(long)]
+    pub url: Option<String>,
+    /// Bearer token for `--url`.
+    #[arg(long, env = "COMMONFATE_TOKEN", hide_env_values = true)]
+    pub token: Option<String>,
+}
+
+/// Runs the bench (starts its own runtime).
+pub fn run(args: BenchIngestArgs) -> anyhow::Result<()> {
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()
+        .context("starting the tokio runtime")?;
+    rt.block_on(bench(args))
+}
+
+async fn bench(args: BenchIngestArgs) -> anyhow::Result<()> {
+    const BASES: u64 = 6;
+    println!(
+        "generating {BASES} synthetic interactions ({} cameras x 3 PNG at {}x{}) ...",
+        args.cameras, args.width, args.height
+    );
+    let bases: Vec<SynthInteraction> = (0..BASES)
+        .map(|s| SynthInteraction::generate(s, args.cameras, args.width, args.height))
+        .collect();
+
+    // Labeling time per camera, on decoded images (no I/O).
+    let cfg = LabelConfig::default();
+    let decoded: Vec<_> = bases
+        .iter()
+        .flat_map(|b| {
+            b.meta.cameras.iter().map(move |c| {
+                let img = |stage: &str| {
+                    let name = format!("{stage}.{}", c.camera);
+                    let bytes = &b.images.iter().find(|(n, _)| *n == name).expect("part").1;
+                    image::load_from_memory(bytes)
+                        .expect("synthetic png")
+                        .into_rgb8()
+                };
+                (
+                    img("before"),
+                    img("lifted"),
+                    img("after"),
+                    c.pick_px,
+                    c.place_px,
+                )
+            })
+        })
+        .collect();
+    let reps = 20;
+    let t0 = Instant::now();
+    for _ in 0..reps {
+        for (b, l, a, pick, place) in &decoded {
+            std::hint::black_box(label_camera(b, l, a, *pick, *place, &cfg));
+        }
+    }
+    let label_ms = t0.elapsed().as_secs_f64() * 1000.0 / (reps * decoded.len()) as f64;
+
+    let tmp = tempfile_dir()?;
+    let (url, server) = match &args.url {
+        Some(u) => (u.trim_end_matches('/').to_string(), None),
+        None => {
+            let mut cfg = ServerConfig::for_tests(tmp.join("data"));
+            cfg.ingest_queue = args.concurrency * 4 + 16;
+            let app = Application::build(cfg).await?;
+            let url = format!("http://{}", app.addr());
+            let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
+            let handle = tokio::spawn(app.run_until(async move {
+                let _ = stop_rx.await;
+            }));
+            (url, Some((stop_tx, handle)))
+        }
+    };
+    let client = reqwest::Client::builder()
+        .pool_max_idle_per_host(args.concurrency)
+        .build()?;
+    let bases = Arc::new(bases);
+    let next = Arc::new(std::sync::atomic::AtomicU64::new(0));
+    let run_id = std::process::id() as u64 * 1_000_000 + rand::random::<u32>() as u64 % 1_000_000;
+    let started = Instant::now();
+    let mut tasks = Vec::new();
+    let mut body_bytes = 0usize;
+    for _ in 0..args.concurrency {
+        let (client, bases, next, url, token) = (
+            client.clone(),
+            bases.clone(),
+            next.clone(),
+            url.clone(),
+            args.token.clone(),
+        );
+        let n = args.n;
+        tasks.push(tokio::spawn(async move {
+            let mut lat = Vec::new();
+            let mut bytes = 0usize;
+            loop {
+                let i = next.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
+                if i >= n {
+                    break;
+                }
+                let base = &bases[(i % bases.len() as u64) as usize];
+                let mut meta = base.meta.clone();
+                meta.idempotency_key = format!("bench-{run_id}-{i}");
+                let mut parts = vec![(
+                    "meta".to_string(),
+                    Some("application/json"),
+                    serde_json::to_vec(&meta)?,
+                )];
+                for (name, png) in &base.images {
+                    parts.push((
+                        name.clone(),
+                        Some("image/png"),
+                        png_with_nonce(png, run_id * 10_000 + i),
+                    ));
+                }
+                let boundary = format!("cfbench{i}");
+                let body = multipart_body(&parts, &boundary);
+                bytes += body.len();
+                let t = Instant::now();
+                let mut req = client
+                    .post(format!("{url}/interactions"))
+                    .header(
+                        "content-type",
+                        format!("multipart/form-data; boundary={boundary}"),
+                    )
+                    .body(body);
+                if let Some(tok) = &token {
+                    req = req.bearer_auth(tok);
+                }
+                let resp = req.send().await?;
+                let status = resp.status();
+                let text = resp.text().await?;
+                anyhow::ensure!(status.as_u16() == 201, "upload {i}: {status} {text}");
+                lat.push(t.elapsed().as_secs_f64());
+            }
+            anyhow::Ok((lat, bytes))
+        }));
+    }
+    let mut lat = Vec::new();
+    for t in tasks {
+        let (l, b) = t.await??;
+        lat.extend(l);
+        body_bytes += b;
+    }
+    let secs = started.elapsed().as_secs_f64();
+    if let Some((stop, handle)) = server {
+        let _ = stop.send(());
+        handle.await??;
+    }
+    lat.sort_by(f64::total_cmp);
+    let pct = |p: f64| lat[((lat.len() as f64 - 1.0) * p).round() as usize] * 1000.0;
+    println!();
+    println!("| metric | value | target |");
+    println!("|---|---|---|");
+    println!(
+        "| interactions | {} ({} cameras x 3 PNG {}x{}) | |",
+        args.n, args.cameras, args.width, args.height
+    );
+    println!(
+        "| mean body size | {:.2} MB | |",
+        body_bytes as f64 / args.n as f64 / 1e6
+    );
+    println!("| client concurrency | {} | |", args.concurrency);
+    println!(
+        "| ingest rate | {:.1} interactions/s | >= 50/s |",
+        args.n as f64 / secs
+    );
+    println!(
+        "| upload latency p50 / p95 / max | {:.1} / {:.1} / {:.1} ms | |",
+        pct(0.5),
+        pct(0.95),
+        pct(1.0)
+    );
+    println!("| labeling per camera (pick + place) | {label_ms:.2} ms | <= 2 ms |");
+    let _ = std::fs::remove_dir_all(&tmp);
+    Ok(())
+}
+
+fn tempfile_dir() -> anyhow::Result<std::path::PathBuf> {
+    let dir = std::env::temp_dir().join(format!(
+        "commonfate-bench-{}-{}",
+        std::process::id(),
+        rand::random::<u32>()
+    ));
+    std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+    Ok(dir)
+}

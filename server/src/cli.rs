@@ -1,0 +1,89 @@
+//! Command-line front ends: `commonfate serve`, `commonfate export`, `commonfate bench-ingest`
+//! (and the `commonfate-server` binary, which is `serve` alone). `main` is synchronous; each
+//! `run` starts its own tokio runtime.
+
+use std::path::PathBuf;
+
+use anyhow::Context;
+use clap::Args;
+
+use crate::config::ServerConfig;
+use crate::http::dataset::CocoSelection;
+use crate::label::ExampleKind;
+use crate::startup::Application;
+use crate::store::Store;
+
+/// `commonfate serve`: run the server.
+#[derive(Debug, Clone, Args)]
+pub struct ServeArgs {
+    /// Server configuration.
+    #[command(flatten)]
+    pub config: ServerConfig,
+}
+
+/// `commonfate export`: write the self-labelled dataset as a COCO directory.
+#[derive(Debug, Clone, Args)]
+pub struct ExportArgs {
+    /// Server data directory.
+    #[arg(long, env = "COMMONFATE_DATA")]
+    pub data: PathBuf,
+    /// Output directory (gets `annotations.json` and `images/`).
+    #[arg(long)]
+    pub coco: PathBuf,
+    /// Only this camera.
+    #[arg(long)]
+    pub camera: Option<u32>,
+    /// Only `pick` or `place` examples.
+    #[arg(long, value_parser = ["pick", "place"])]
+    pub kind: Option<String>,
+    /// Also export negative examples (images without annotations).
+    #[arg(long)]
+    pub include_negatives: bool,
+}
+
+fn runtime() -> anyhow::Result<tokio::runtime::Runtime> {
+    tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()
+        .context("starting the tokio runtime")
+}
+
+/// Runs the server until SIGINT/SIGTERM.
+pub fn serve(args: ServeArgs) -> anyhow::Result<()> {
+    crate::telemetry::init_tracing(args.config.log_json);
+    runtime()?.block_on(async move {
+        let app = Application::build(args.config).await?;
+        // One machine-readable line on stdout, for scripts that start with port 0.
+        println!("commonfate listening on http://{}", app.addr());
+        app.run_until_stopped().await
+    })
+}
+
+/// Exports the COCO directory.
+pub fn export(args: ExportArgs) -> anyhow::Result<()> {
+    runtime()?.block_on(async move {
+        let store = Store::open(&args.data)
+            .await
+            .with_context(|| format!("opening {}", args.data.display()))?;
+        let sel = CocoSelection {
+            camera: args.camera,
+            kind: args.kind.as_deref().map(|k| {
+                if k == "pick" {
+                    ExampleKind::Pick
+                } else {
+                    ExampleKind::Place
+                }
+            }),
+            include_negatives: args.include_negatives,
+        };
+        let ds = crate::export::export_coco(&store, &args.coco, &sel).await?;
+        store.close().await;
+        println!(
+            "wrote {} images, {} annotations to {}",
+            ds.images.len(),
+            ds.annotations.len(),
+            args.coco.display()
+        );
+        Ok(())
+    })
+}

@@ -1,0 +1,168 @@
+//! Server configuration: one clap flag per setting, each also read from a `COMMONFATE_*`
+//! environment variable (all listed in `deploy/env.sample`).
+//!
+//! Tokens are [`Secret`]s: their `Debug` prints `***`, so logging the config never leaks them.
+
+use std::net::SocketAddr;
+use std::path::PathBuf;
+
+use clap::Args;
+
+use crate::label::LabelConfig;
+
+/// A string that never appears in logs or `Debug` output.
+#[derive(Clone, PartialEq, Eq)]
+pub struct Secret(String);
+
+impl Secret {
+    /// Wraps a secret value.
+    pub fn new(s: impl Into<String>) -> Self {
+        Secret(s.into())
+    }
+
+    /// The secret value (only for comparison).
+    pub fn expose(&self) -> &str {
+        &self.0
+    }
+}
+
+impl std::fmt::Debug for Secret {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("\"***\"")
+    }
+}
+
+impl std::str::FromStr for Secret {
+    type Err = std::convert::Infallible;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        Ok(Secret(s.to_string()))
+    }
+}
+
+/// Everything `commonfate serve` / `commonfate-server` can be told.
+#[derive(Debug, Clone, Args)]
+pub struct ServerConfig {
+    /// Data directory: holds `commonfate.sqlite` and the `blobs/` store (created if missing).
+    #[arg(long, env = "COMMONFATE_DATA", default_value = "data")]
+    pub data: PathBuf,
+
+    /// Address to listen on (port 0 picks a free port).
+    #[arg(long, env = "COMMONFATE_ADDR", default_value = "127.0.0.1:8080")]
+    pub addr: SocketAddr,
+
+    /// Largest accepted request body in bytes (413 above).
+    #[arg(long, env = "COMMONFATE_MAX_BODY_BYTES", default_value_t = 64 * 1024 * 1024)]
+    pub max_body_bytes: usize,
+
+    /// Largest accepted image in pixels (width × height), checked before decoding (422 above).
+    #[arg(long, env = "COMMONFATE_MAX_IMAGE_PIXELS", default_value_t = 4096 * 4096)]
+    pub max_image_pixels: u64,
+
+    /// Largest number of cameras one interaction may carry.
+    #[arg(long, env = "COMMONFATE_MAX_CAMERAS", default_value_t = 16)]
+    pub max_cameras: usize,
+
+    /// Request timeout in seconds (408 after).
+    #[arg(long, env = "COMMONFATE_REQUEST_TIMEOUT_SECS", default_value_t = 60)]
+    pub request_timeout_secs: u64,
+
+    /// Uploads processed at once; more wait up to `--ingest-queue` deep, beyond that 429.
+    #[arg(long, env = "COMMONFATE_INGEST_CONCURRENCY", default_value_t = 4)]
+    pub ingest_concurrency: usize,
+
+    /// Uploads allowed to wait for a processing slot before the server answers 429.
+    #[arg(long, env = "COMMONFATE_INGEST_QUEUE", default_value_t = 64)]
+    pub ingest_queue: usize,
+
+    /// Bearer tokens of workers (upload, segment), comma separated. With no worker and no
+    /// admin token configured, authentication is off (a warning is logged at start).
+    #[arg(
+        long,
+        env = "COMMONFATE_WORKER_TOKENS",
+        value_delimiter = ',',
+        hide_env_values = true
+    )]
+    pub worker_tokens: Vec<Secret>,
+
+    /// Bearer tokens of admins (everything workers may, plus model management), comma separated.
+    #[arg(
+        long,
+        env = "COMMONFATE_ADMIN_TOKENS",
+        value_delimiter = ',',
+        hide_env_values = true
+    )]
+    pub admin_tokens: Vec<Secret>,
+
+    /// Require a (worker or admin) token for reads (GET of interactions, dataset, images).
+    #[arg(long, env = "COMMONFATE_PROTECT_READS", default_value_t = false)]
+    pub protect_reads: bool,
+
+    /// JSON file with labeling parameters (fields of `LabelConfig`; missing fields default).
+    #[arg(long, env = "COMMONFATE_LABEL_CONFIG")]
+    pub label_config: Option<PathBuf>,
+
+    /// Log as JSON lines (for deployment) instead of human-readable text.
+    #[arg(long, env = "COMMONFATE_LOG_JSON", default_value_t = false)]
+    pub log_json: bool,
+}
+
+impl ServerConfig {
+    /// A configuration for tests: the given data dir, port 0, defaults elsewhere.
+    pub fn for_tests(data: impl Into<PathBuf>) -> Self {
+        ServerConfig {
+            data: data.into(),
+            addr: "127.0.0.1:0"
+                .parse()
+                .expect("literal address; this is a bug"),
+            max_body_bytes: 64 * 1024 * 1024,
+            max_image_pixels: 4096 * 4096,
+            max_cameras: 16,
+            request_timeout_secs: 60,
+            ingest_concurrency: 4,
+            ingest_queue: 64,
+            worker_tokens: Vec::new(),
+            admin_tokens: Vec::new(),
+            protect_reads: false,
+            label_config: None,
+            log_json: false,
+        }
+    }
+
+    /// Loads the labeling parameters (`--label-config`), or the defaults.
+    pub fn load_label_config(&self) -> anyhow::Result<LabelConfig> {
+        use anyhow::Context;
+        let cfg = match &self.label_config {
+            None => LabelConfig::default(),
+            Some(p) => {
+                let text = std::fs::read_to_string(p)
+                    .with_context(|| format!("reading label config {}", p.display()))?;
+                serde_json::from_str(&text)
+                    .with_context(|| format!("parsing label config {}", p.display()))?
+            }
+        };
+        cfg.validate()
+            .map_err(|e| anyhow::anyhow!("invalid label config: {e}"))?;
+        Ok(cfg)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::Parser;
+
+    #[derive(Parser)]
+    struct Wrap {
+        #[command(flatten)]
+        cfg: ServerConfig,
+    }
+
+    #[test]
+    fn tokens_parse_comma_separated_and_never_print() {
+        let w = Wrap::parse_from(["x", "--worker-tokens", "aaa,bbb", "--admin-tokens", "root"]);
+        assert_eq!(w.cfg.worker_tokens.len(), 2);
+        assert_eq!(w.cfg.worker_tokens[1].expose(), "bbb");
+        let dbg = format!("{:?}", w.cfg);
+        assert!(!dbg.contains("aaa") && !dbg.contains("root"), "{dbg}");
+    }
+}

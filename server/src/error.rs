@@ -1,0 +1,214 @@
+//! The one HTTP error type ([`ApiError`]) and its status table.
+//!
+//! Every failure a client can see leaves the server as `{"error":{"code","message"}}`
+//! ([`commonfate_proto::wire::ApiError`]) with one of the statuses below. Internal failures
+//! are logged with their cause and answered with a generic 500 message: details of the store
+//! or the file system never reach the client.
+//!
+//! | variant | status | code |
+//! |---|---|---|
+//! | `BadRequest` | 400 | `bad_request` (malformed multipart, JSON syntax, bad query) |
+//! | `Unauthorized` | 401 | `unauthorized` (missing or unknown bearer token) |
+//! | `Forbidden` | 403 | `forbidden` (token lacks the role) |
+//! | `NotFound` | 404 | `not_found` |
+//! | `Conflict` | 409 | `conflict` (idempotency key reused with different content) |
+//! | `Timeout` | 408 | `timeout` |
+//! | `PayloadTooLarge` | 413 | `payload_too_large` (body over the limit) |
+//! | `UnsupportedMediaType` | 415 | `unsupported_media_type` (not multipart, not PNG/JPEG) |
+//! | `Unprocessable` | 422 | `unprocessable` (well-formed but invalid: missing parts, bad image, sizes, pixels outside) |
+//! | `Overloaded` | 429 | `overloaded` (ingest queue full) |
+//! | `NotReady` | 503 | `not_ready` |
+//! | `Internal` | 500 | `internal` |
+
+use axum::Json;
+use axum::extract::multipart::MultipartError;
+use axum::extract::rejection::{JsonRejection, PathRejection, QueryRejection};
+use axum::http::{StatusCode, header};
+use axum::response::{IntoResponse, Response};
+use commonfate_proto::wire;
+
+/// An error answered to an HTTP client.
+#[derive(Debug, thiserror::Error)]
+pub enum ApiError {
+    /// 400: the request could not be parsed.
+    #[error("{0}")]
+    BadRequest(String),
+    /// 401: no or unknown credentials.
+    #[error("{0}")]
+    Unauthorized(String),
+    /// 403: credentials without the needed role.
+    #[error("{0}")]
+    Forbidden(String),
+    /// 404.
+    #[error("{0}")]
+    NotFound(String),
+    /// 409: conflicts with stored state.
+    #[error("{0}")]
+    Conflict(String),
+    /// 408: the request took longer than the configured timeout.
+    #[error("{0}")]
+    Timeout(String),
+    /// 413: body over the configured limit.
+    #[error("{0}")]
+    PayloadTooLarge(String),
+    /// 415: wrong content type.
+    #[error("{0}")]
+    UnsupportedMediaType(String),
+    /// 422: parsed but semantically invalid.
+    #[error("{0}")]
+    Unprocessable(String),
+    /// 429: too many concurrent requests of this kind.
+    #[error("{0}")]
+    Overloaded(String),
+    /// 503: the service cannot answer yet.
+    #[error("{0}")]
+    NotReady(String),
+    /// 500: a bug or an I/O failure; the cause is logged, not returned.
+    #[error("internal error: {0:#}")]
+    Internal(#[from] anyhow::Error),
+}
+
+impl ApiError {
+    /// The status and stable code of this error (the table in the module doc).
+    pub fn status_code(&self) -> (StatusCode, &'static str) {
+        match self {
+            ApiError::BadRequest(_) => (StatusCode::BAD_REQUEST, "bad_request"),
+            ApiError::Unauthorized(_) => (StatusCode::UNAUTHORIZED, "unauthorized"),
+            ApiError::Forbidden(_) => (StatusCode::FORBIDDEN, "forbidden"),
+            ApiError::NotFound(_) => (StatusCode::NOT_FOUND, "not_found"),
+            ApiError::Conflict(_) => (StatusCode::CONFLICT, "conflict"),
+            ApiError::Timeout(_) => (StatusCode::REQUEST_TIMEOUT, "timeout"),
+            ApiError::PayloadTooLarge(_) => (StatusCode::PAYLOAD_TOO_LARGE, "payload_too_large"),
+            ApiError::UnsupportedMediaType(_) => {
+                (StatusCode::UNSUPPORTED_MEDIA_TYPE, "unsupported_media_type")
+            }
+            ApiError::Unprocessable(_) => (StatusCode::UNPROCESSABLE_ENTITY, "unprocessable"),
+            ApiError::Overloaded(_) => (StatusCode::TOO_MANY_REQUESTS, "overloaded"),
+            ApiError::NotReady(_) => (StatusCode::SERVICE_UNAVAILABLE, "not_ready"),
+            ApiError::Internal(_) => (StatusCode::INTERNAL_SERVER_ERROR, "internal"),
+        }
+    }
+
+    /// Builds an error from a status and message (for rejections of tower layers).
+    pub fn from_status(status: StatusCode, message: impl Into<String>) -> ApiError {
+        let m = message.into();
+        match status {
+            StatusCode::BAD_REQUEST => ApiError::BadRequest(m),
+            StatusCode::UNAUTHORIZED => ApiError::Unauthorized(m),
+            StatusCode::FORBIDDEN => ApiError::Forbidden(m),
+            StatusCode::NOT_FOUND => ApiError::NotFound(m),
+            StatusCode::CONFLICT => ApiError::Conflict(m),
+            StatusCode::REQUEST_TIMEOUT => ApiError::Timeout(m),
+            StatusCode::PAYLOAD_TOO_LARGE => ApiError::PayloadTooLarge(m),
+            StatusCode::UNSUPPORTED_MEDIA_TYPE => ApiError::UnsupportedMediaType(m),
+            StatusCode::UNPROCESSABLE_ENTITY => ApiError::Unprocessable(m),
+            StatusCode::TOO_MANY_REQUESTS => ApiError::Overloaded(m),
+            StatusCode::SERVICE_UNAVAILABLE => ApiError::NotReady(m),
+            _ if status.is_client_error() => ApiError::BadRequest(m),
+            _ => ApiError::Internal(anyhow::anyhow!(m)),
+        }
+    }
+}
+
+impl IntoResponse for ApiError {
+    fn into_response(self) -> Response {
+        let (status, code) = self.status_code();
+        let message = match &self {
+            ApiError::Internal(e) => {
+                tracing::error!(error = ?e, "internal error");
+                "internal server error".to_string()
+            }
+            other => other.to_string(),
+        };
+        let mut resp = (status, Json(wire::ApiError::new(code, message))).into_response();
+        if status == StatusCode::UNAUTHORIZED {
+            resp.headers_mut().insert(
+                header::WWW_AUTHENTICATE,
+                header::HeaderValue::from_static("Bearer"),
+            );
+        }
+        resp
+    }
+}
+
+impl From<JsonRejection> for ApiError {
+    fn from(r: JsonRejection) -> Self {
+        ApiError::from_status(r.status(), r.body_text())
+    }
+}
+
+impl From<QueryRejection> for ApiError {
+    fn from(r: QueryRejection) -> Self {
+        ApiError::BadRequest(r.body_text())
+    }
+}
+
+impl From<PathRejection> for ApiError {
+    fn from(r: PathRejection) -> Self {
+        ApiError::from_status(r.status(), r.body_text())
+    }
+}
+
+impl From<MultipartError> for ApiError {
+    fn from(e: MultipartError) -> Self {
+        // The multipart reader reports the body limit as 413 and framing errors as 400.
+        ApiError::from_status(e.status(), e.body_text())
+    }
+}
+
+impl From<crate::store::StoreError> for ApiError {
+    fn from(e: crate::store::StoreError) -> Self {
+        ApiError::Internal(e.into())
+    }
+}
+
+impl From<crate::ingest::IngestError> for ApiError {
+    fn from(e: crate::ingest::IngestError) -> Self {
+        use crate::ingest::IngestError as E;
+        let m = e.to_string();
+        match e {
+            E::MetaSyntax(_) | E::DuplicatePart(_) => ApiError::BadRequest(m),
+            E::UnsupportedType { .. } => ApiError::UnsupportedMediaType(m),
+            E::MetaInvalid(_)
+            | E::MissingPart(_)
+            | E::UnknownPart(_)
+            | E::InvalidImage { .. }
+            | E::ImageTooLarge { .. }
+            | E::SizeMismatch { .. }
+            | E::PixelOutside { .. } => ApiError::Unprocessable(m),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_variant_maps_to_its_status_and_back() {
+        let all = [
+            ApiError::BadRequest(String::new()),
+            ApiError::Unauthorized(String::new()),
+            ApiError::Forbidden(String::new()),
+            ApiError::NotFound(String::new()),
+            ApiError::Conflict(String::new()),
+            ApiError::Timeout(String::new()),
+            ApiError::PayloadTooLarge(String::new()),
+            ApiError::UnsupportedMediaType(String::new()),
+            ApiError::Unprocessable(String::new()),
+            ApiError::Overloaded(String::new()),
+            ApiError::NotReady(String::new()),
+        ];
+        for e in all {
+            let (status, code) = e.status_code();
+            let back = ApiError::from_status(status, "x");
+            assert_eq!(back.status_code(), (status, code));
+        }
+        assert_eq!(
+            ApiError::Internal(anyhow::anyhow!("secret path /x"))
+                .status_code()
+                .0,
+            StatusCode::INTERNAL_SERVER_ERROR
+        );
+    }
+}

@@ -1,0 +1,52 @@
+//! `commonfate export`: the self-labelled examples as a COCO directory like the sim's
+//! (`OUT/annotations.json`, images in `OUT/images/`).
+
+use std::path::Path;
+
+use anyhow::Context;
+use commonfate_proto::coco::CocoDataset;
+
+use crate::http::dataset::{CocoSelection, build_dataset};
+use crate::label::ExampleKind;
+use crate::store::{ExampleRow, Store};
+
+/// File name of an example's image inside `OUT/images/`.
+pub fn export_file_name(r: &ExampleRow) -> String {
+    let stage = match r.label.kind {
+        ExampleKind::Pick => "before",
+        ExampleKind::Place => "after",
+    };
+    let ext = if r.media_type == "image/jpeg" {
+        "jpg"
+    } else {
+        "png"
+    };
+    format!(
+        "{:06}_c{}_{}.{}",
+        r.label.interaction_id, r.label.camera, stage, ext
+    )
+}
+
+/// Writes the selected examples of `store` to `out`; returns the dataset written.
+pub async fn export_coco(
+    store: &Store,
+    out: &Path,
+    sel: &CocoSelection,
+) -> anyhow::Result<CocoDataset> {
+    let rows = store.list_examples(&sel.filter()).await?;
+    let ds = build_dataset(&rows, export_file_name);
+    let images = out.join("images");
+    std::fs::create_dir_all(&images).with_context(|| format!("creating {}", images.display()))?;
+    for r in &rows {
+        let bytes = store.blobs().get(&r.image_sha256)?.with_context(|| {
+            format!("blob {} of label {} is missing", r.image_sha256, r.label.id)
+        })?;
+        let path = images.join(export_file_name(r));
+        std::fs::write(&path, bytes).with_context(|| format!("writing {}", path.display()))?;
+    }
+    ds.validate()
+        .context("exported dataset does not validate (a bug)")?;
+    ds.save(out)
+        .with_context(|| format!("writing {}", out.display()))?;
+    Ok(ds)
+}

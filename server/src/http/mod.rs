@@ -1,0 +1,224 @@
+//! The HTTP layer: shared state, one router per resource merged here, and the middleware
+//! stack (tracing, request metrics, timeout, body limit, panic catcher, JSON 404/405).
+
+pub mod auth;
+pub mod dataset;
+pub mod health;
+pub mod interactions;
+pub mod ops;
+#[cfg(test)]
+mod tests;
+
+use std::sync::Arc;
+use std::sync::atomic::AtomicUsize;
+use std::time::{Duration, Instant};
+
+use axum::Router;
+use axum::error_handling::HandleErrorLayer;
+use axum::extract::{DefaultBodyLimit, MatchedPath, Request};
+use axum::middleware::Next;
+use axum::response::{IntoResponse, Response};
+use metrics_exporter_prometheus::PrometheusHandle;
+use serde::Serialize;
+use tower::ServiceBuilder;
+use tower_http::catch_panic::CatchPanicLayer;
+use tower_http::trace::TraceLayer;
+use utoipa::{Modify, OpenApi, ToSchema};
+
+use crate::config::ServerConfig;
+use crate::error::ApiError;
+use crate::ingest::IngestLimits;
+use crate::label::LabelConfig;
+use crate::store::Store;
+
+/// State shared by all handlers. Cheap to clone.
+#[derive(Debug, Clone)]
+pub struct AppState {
+    /// The store.
+    pub store: Store,
+    /// The configuration.
+    pub config: Arc<ServerConfig>,
+    /// Labeling parameters.
+    pub label_config: Arc<LabelConfig>,
+    /// Upload limits.
+    pub limits: IngestLimits,
+    /// Tokens.
+    pub auth: Arc<auth::Auth>,
+    /// Processing slots for uploads.
+    pub ingest_slots: Arc<tokio::sync::Semaphore>,
+    /// Uploads admitted (processing or waiting).
+    pub ingest_waiting: Arc<AtomicUsize>,
+    /// Prometheus registry handle.
+    pub metrics: PrometheusHandle,
+}
+
+impl AppState {
+    /// State over an open store.
+    pub fn new(store: Store, config: ServerConfig, label_config: LabelConfig) -> AppState {
+        let limits = IngestLimits {
+            max_image_pixels: config.max_image_pixels,
+            max_cameras: config.max_cameras,
+        };
+        AppState {
+            store,
+            auth: Arc::new(auth::Auth::new(
+                &config.worker_tokens,
+                &config.admin_tokens,
+                config.protect_reads,
+            )),
+            ingest_slots: Arc::new(tokio::sync::Semaphore::new(
+                config.ingest_concurrency.max(1),
+            )),
+            ingest_waiting: Arc::new(AtomicUsize::new(0)),
+            limits,
+            label_config: Arc::new(label_config),
+            metrics: crate::telemetry::metrics_handle(),
+            config: Arc::new(config),
+        }
+    }
+}
+
+/// The error shape, for the OpenAPI document.
+#[derive(Serialize, ToSchema)]
+pub struct ErrorDoc {
+    /// The error.
+    pub error: ErrorBodyDoc,
+}
+
+/// Body of [`ErrorDoc`].
+#[derive(Serialize, ToSchema)]
+pub struct ErrorBodyDoc {
+    /// Stable snake_case code (`bad_request`, `unauthorized`, `forbidden`, `not_found`,
+    /// `conflict`, `timeout`, `payload_too_large`, `unsupported_media_type`, `unprocessable`,
+    /// `overloaded`, `not_ready`, `internal`).
+    pub code: String,
+    /// Human-readable message.
+    pub message: String,
+}
+
+/// A stored interaction (`commonfate_proto::wire::InteractionRecord`), for the OpenAPI document.
+#[derive(Serialize, ToSchema)]
+pub struct RecordDoc {
+    /// Server id.
+    pub id: u64,
+    /// Receive time, unix ms.
+    pub received_at_ms: u64,
+    /// The `meta` part as accepted.
+    #[schema(value_type = Object)]
+    pub meta: serde_json::Value,
+    /// Per camera: `{camera, pick: Label, place: Label}`.
+    pub labels: Vec<CameraLabelsDoc>,
+}
+
+/// Labels of one camera.
+#[derive(Serialize, ToSchema)]
+pub struct CameraLabelsDoc {
+    /// Camera index.
+    pub camera: u32,
+    /// `before` vs `lifted` at the pick pixel (mask on `before`).
+    pub pick: LabelDoc,
+    /// `lifted` vs `after` at the place pixel (mask on `after`).
+    pub place: LabelDoc,
+}
+
+/// One label.
+#[derive(Serialize, ToSchema)]
+pub struct LabelDoc {
+    /// An object moved (mask area over the minimum).
+    pub positive: bool,
+    /// Mask area in pixels.
+    pub mask_area: u64,
+    /// COCO RLE `{size:[h,w], counts}`, when a component was found.
+    #[schema(value_type = Option<Object>)]
+    pub mask: Option<serde_json::Value>,
+}
+
+struct BearerScheme;
+
+impl Modify for BearerScheme {
+    fn modify(&self, openapi: &mut utoipa::openapi::OpenApi) {
+        use utoipa::openapi::security::{HttpAuthScheme, HttpBuilder, SecurityScheme};
+        let components = openapi.components.get_or_insert_with(Default::default);
+        components.add_security_scheme(
+            "bearer",
+            SecurityScheme::Http(HttpBuilder::new().scheme(HttpAuthScheme::Bearer).build()),
+        );
+    }
+}
+
+/// The OpenAPI 3 document, generated from the handlers' annotations.
+#[derive(OpenApi)]
+#[openapi(
+    info(title = "commonfate", description = "Learning instance segmentation by interaction: interaction store, labels, dataset."),
+    paths(
+        health::healthz,
+        interactions::create_interaction,
+        interactions::list_interactions,
+        interactions::get_interaction,
+        interactions::delete_interaction,
+        interactions::get_view_image,
+        dataset::coco,
+        ops::metrics,
+        ops::openapi,
+    ),
+    components(schemas(ErrorDoc, RecordDoc, interactions::InteractionPage, health::Health)),
+    modifiers(&BearerScheme),
+)]
+pub struct ApiDoc;
+
+async fn track_metrics(req: Request, next: Next) -> Response {
+    let start = Instant::now();
+    let route = req
+        .extensions()
+        .get::<MatchedPath>()
+        .map(|p| p.as_str().to_string())
+        .unwrap_or_else(|| "unmatched".into());
+    let method = req.method().to_string();
+    let resp = next.run(req).await;
+    let status = resp.status().as_u16().to_string();
+    metrics::counter!("commonfate_http_requests_total",
+        "method" => method.clone(), "route" => route.clone(), "status" => status)
+    .increment(1);
+    metrics::histogram!("commonfate_http_request_duration_seconds", "method" => method, "route" => route)
+        .record(start.elapsed().as_secs_f64());
+    resp
+}
+
+async fn not_found() -> ApiError {
+    ApiError::NotFound("no such route".into())
+}
+
+async fn method_not_allowed() -> Response {
+    let mut r = ApiError::BadRequest("method not allowed on this route".into()).into_response();
+    *r.status_mut() = axum::http::StatusCode::METHOD_NOT_ALLOWED;
+    r
+}
+
+fn panic_response(_: Box<dyn std::any::Any + Send + 'static>) -> Response {
+    ApiError::Internal(anyhow::anyhow!("handler panicked")).into_response()
+}
+
+/// The full application router with its middleware.
+pub fn router(state: AppState) -> Router {
+    let timeout = Duration::from_secs(state.config.request_timeout_secs.max(1));
+    let body_limit = state.config.max_body_bytes;
+    Router::new()
+        .merge(health::router())
+        .merge(interactions::router())
+        .merge(dataset::router())
+        .merge(ops::router())
+        .fallback(not_found)
+        .method_not_allowed_fallback(method_not_allowed)
+        .layer(DefaultBodyLimit::max(body_limit))
+        .layer(
+            ServiceBuilder::new()
+                .layer(CatchPanicLayer::custom(panic_response))
+                .layer(TraceLayer::new_for_http())
+                .layer(axum::middleware::from_fn(track_metrics))
+                .layer(HandleErrorLayer::new(|_: tower::BoxError| async {
+                    ApiError::Timeout("request took too long".into())
+                }))
+                .timeout(timeout),
+        )
+        .with_state(state)
+}

@@ -1,0 +1,435 @@
+//! The upload pipeline behind `POST /interactions`, independent of HTTP: validate the parts,
+//! decode the images under a pixel budget, label every camera, encode the masks, and hand
+//! the store a [`NewInteraction`] plus the blobs to make durable first.
+//!
+//! Order matters for "nothing stored on failure": every check runs before the first blob is
+//! written, and rows are inserted only after all blobs are durable, in one transaction.
+//!
+//! The work is split so that a re-sent upload costs only hashing: [`Parsed::parse`] checks
+//! the structure and hashes the parts (the idempotency key can then be looked up), and
+//! [`Parsed::label`] does the decoding and labeling.
+
+use std::collections::BTreeMap;
+use std::io::Cursor;
+
+use axum::body::Bytes;
+use commonfate_proto::mask::Mask;
+use commonfate_proto::wire::InteractionMeta;
+use image::{ImageFormat, ImageReader, RgbImage};
+use sha2::{Digest, Sha256};
+
+use crate::label::{self, Example, LabelConfig};
+use crate::store::{NewInteraction, NewLabel, NewView, sha256_hex};
+
+/// The three images of a camera, in capture order.
+pub const STAGES: [&str; 3] = ["before", "lifted", "after"];
+
+/// Limits on uploads.
+#[derive(Debug, Clone)]
+pub struct IngestLimits {
+    /// Largest width × height of one image.
+    pub max_image_pixels: u64,
+    /// Largest number of cameras.
+    pub max_cameras: usize,
+}
+
+impl Default for IngestLimits {
+    fn default() -> Self {
+        IngestLimits {
+            max_image_pixels: 4096 * 4096,
+            max_cameras: 16,
+        }
+    }
+}
+
+/// Why an upload was rejected; each maps to one HTTP status (see `From<IngestError>` for
+/// `ApiError`).
+#[derive(Debug, thiserror::Error)]
+pub enum IngestError {
+    /// The `meta` part is not JSON (400).
+    #[error("meta is not valid JSON: {0}")]
+    MetaSyntax(String),
+    /// The `meta` part is JSON of the wrong shape: unknown/missing fields, types (422).
+    #[error("meta: {0}")]
+    MetaInvalid(String),
+    /// A part appears twice (400).
+    #[error("part {0:?} appears more than once")]
+    DuplicatePart(String),
+    /// A required part is absent (422).
+    #[error("missing part {0:?}")]
+    MissingPart(String),
+    /// A part that is not `meta` or an image of a listed camera (422).
+    #[error("unexpected part {0:?}")]
+    UnknownPart(String),
+    /// A part declared with a content type that is not an image we read (415).
+    #[error("part {part:?}: unsupported media type {media_type:?} (want image/png or image/jpeg)")]
+    UnsupportedType {
+        /// The part.
+        part: String,
+        /// Its declared or sniffed type.
+        media_type: String,
+    },
+    /// Bytes that do not decode as the image they claim to be: garbage or truncated (422).
+    #[error("part {part:?}: not a decodable image: {message}")]
+    InvalidImage {
+        /// The part.
+        part: String,
+        /// Decoder message.
+        message: String,
+    },
+    /// An image over the pixel budget, refused before decoding (422).
+    #[error("part {part:?}: {width}x{height} exceeds the limit of {limit} pixels")]
+    ImageTooLarge {
+        /// The part.
+        part: String,
+        /// Declared width.
+        width: u32,
+        /// Declared height.
+        height: u32,
+        /// The limit.
+        limit: u64,
+    },
+    /// The three images of a camera differ in size (422).
+    #[error("camera {camera}: {stage} is {got:?} but before is {want:?}")]
+    SizeMismatch {
+        /// Camera.
+        camera: u32,
+        /// Which image.
+        stage: &'static str,
+        /// Its size.
+        got: (u32, u32),
+        /// The before image's size.
+        want: (u32, u32),
+    },
+    /// A pick or place pixel outside its camera's image (422).
+    #[error("camera {camera}: {which} pixel {px:?} is outside the {width}x{height} image")]
+    PixelOutside {
+        /// Camera.
+        camera: u32,
+        /// `pick_px` or `place_px`.
+        which: &'static str,
+        /// The pixel.
+        px: [f64; 2],
+        /// Image width.
+        width: u32,
+        /// Image height.
+        height: u32,
+    },
+}
+
+/// One multipart part as received.
+#[derive(Debug, Clone)]
+pub struct Part {
+    /// Part (field) name.
+    pub name: String,
+    /// Declared content type, if any.
+    pub content_type: Option<String>,
+    /// Body.
+    pub bytes: Bytes,
+}
+
+#[derive(Debug, Clone)]
+struct ImagePart {
+    name: String,
+    bytes: Bytes,
+    sha256: String,
+    format: ImageFormat,
+}
+
+/// An upload whose structure is valid and whose parts are hashed; images not yet decoded.
+#[derive(Debug, Clone)]
+pub struct Parsed {
+    /// The validated metadata.
+    pub meta: InteractionMeta,
+    /// sha256 over the canonical meta and every part's name and sha256.
+    pub content_sha256: String,
+    // per camera (in meta order): before, lifted, after
+    images: Vec<[ImagePart; 3]>,
+}
+
+/// A labelled upload: the rows to insert and the blobs to make durable before.
+#[derive(Debug, Clone)]
+pub struct Prepared {
+    /// Rows (received time filled by the caller).
+    pub interaction: NewInteraction,
+    /// `(sha256, bytes)` of every image and mask.
+    pub blobs: Vec<(String, Bytes)>,
+    /// Labeling time per camera, seconds (for metrics and the bench).
+    pub label_seconds: Vec<f64>,
+}
+
+fn sniff(part: &str, declared: Option<&str>, bytes: &[u8]) -> Result<ImageFormat, IngestError> {
+    if let Some(ct) = declared {
+        let ct = ct
+            .split(';')
+            .next()
+            .unwrap_or("")
+            .trim()
+            .to_ascii_lowercase();
+        if !matches!(
+            ct.as_str(),
+            "image/png" | "image/jpeg" | "image/jpg" | "application/octet-stream"
+        ) {
+            return Err(IngestError::UnsupportedType {
+                part: part.into(),
+                media_type: ct,
+            });
+        }
+    }
+    match image::guess_format(bytes) {
+        Ok(f @ (ImageFormat::Png | ImageFormat::Jpeg)) => Ok(f),
+        Ok(other) => Err(IngestError::UnsupportedType {
+            part: part.into(),
+            media_type: other.to_mime_type().to_string(),
+        }),
+        Err(_) => Err(IngestError::InvalidImage {
+            part: part.into(),
+            message: "unrecognised image signature".into(),
+        }),
+    }
+}
+
+impl Parsed {
+    /// Checks the parts: `meta` (JSON [`InteractionMeta`], validated) and `before.c`,
+    /// `lifted.c`, `after.c` for each listed camera, nothing else; hashes every part.
+    pub fn parse(parts: Vec<Part>, limits: &IngestLimits) -> Result<Parsed, IngestError> {
+        let mut by_name: BTreeMap<String, Part> = BTreeMap::new();
+        for p in parts {
+            if by_name.contains_key(&p.name) {
+                return Err(IngestError::DuplicatePart(p.name));
+            }
+            by_name.insert(p.name.clone(), p);
+        }
+        let meta_part = by_name
+            .remove("meta")
+            .ok_or_else(|| IngestError::MissingPart("meta".into()))?;
+        let meta: InteractionMeta = serde_json::from_slice(&meta_part.bytes).map_err(|e| {
+            use serde_json::error::Category;
+            match e.classify() {
+                Category::Data => IngestError::MetaInvalid(e.to_string()),
+                _ => IngestError::MetaSyntax(e.to_string()),
+            }
+        })?;
+        meta.validate()
+            .map_err(|e| IngestError::MetaInvalid(e.to_string()))?;
+        if meta.cameras.len() > limits.max_cameras {
+            return Err(IngestError::MetaInvalid(format!(
+                "{} cameras exceed the limit of {}",
+                meta.cameras.len(),
+                limits.max_cameras
+            )));
+        }
+        let mut images = Vec::with_capacity(meta.cameras.len());
+        for cam in &meta.cameras {
+            let mut stage_parts = Vec::with_capacity(3);
+            for stage in STAGES {
+                let name = format!("{stage}.{}", cam.camera);
+                let p = by_name
+                    .remove(&name)
+                    .ok_or_else(|| IngestError::MissingPart(name.clone()))?;
+                let format = sniff(&name, p.content_type.as_deref(), &p.bytes)?;
+                stage_parts.push(ImagePart {
+                    sha256: sha256_hex(&p.bytes),
+                    name,
+                    bytes: p.bytes,
+                    format,
+                });
+            }
+            let [b, l, a]: [ImagePart; 3] =
+                stage_parts.try_into().expect("three stages; this is a bug");
+            images.push([b, l, a]);
+        }
+        if let Some(extra) = by_name.into_keys().next() {
+            return Err(IngestError::UnknownPart(extra));
+        }
+        // Canonical meta (re-serialised) so formatting differences of a re-send don't matter.
+        let mut h = Sha256::new();
+        h.update(serde_json::to_vec(&meta).expect("InteractionMeta serialises; this is a bug"));
+        for cam in &images {
+            for p in cam {
+                h.update(p.name.as_bytes());
+                h.update(p.sha256.as_bytes());
+            }
+        }
+        let content_sha256 = h.finalize().iter().map(|b| format!("{b:02x}")).collect();
+        Ok(Parsed {
+            meta,
+            content_sha256,
+            images,
+        })
+    }
+
+    /// Decodes every image within `limits`, checks sizes and pixels, labels each camera.
+    pub fn label(self, limits: &IngestLimits, cfg: &LabelConfig) -> Result<Prepared, IngestError> {
+        let labeler = cfg.fingerprint();
+        let mut views = Vec::with_capacity(self.images.len());
+        let mut blobs = Vec::new();
+        let mut label_seconds = Vec::with_capacity(self.images.len());
+        for (cam, parts) in self.meta.cameras.iter().zip(self.images) {
+            let mut decoded: Vec<RgbImage> = Vec::with_capacity(3);
+            for (i, p) in parts.iter().enumerate() {
+                let img = decode(p, limits)?;
+                if i > 0 && img.dimensions() != decoded[0].dimensions() {
+                    return Err(IngestError::SizeMismatch {
+                        camera: cam.camera,
+                        stage: STAGES[i],
+                        got: img.dimensions(),
+                        want: decoded[0].dimensions(),
+                    });
+                }
+                decoded.push(img);
+            }
+            let (w, h) = decoded[0].dimensions();
+            for (which, px) in [("pick_px", cam.pick_px), ("place_px", cam.place_px)] {
+                if !(px[0] >= 0.0 && px[1] >= 0.0 && px[0] < f64::from(w) && px[1] < f64::from(h)) {
+                    return Err(IngestError::PixelOutside {
+                        camera: cam.camera,
+                        which,
+                        px,
+                        width: w,
+                        height: h,
+                    });
+                }
+            }
+            let t0 = std::time::Instant::now();
+            let examples = label::label_camera(
+                &decoded[0],
+                &decoded[1],
+                &decoded[2],
+                cam.pick_px,
+                cam.place_px,
+                cfg,
+            );
+            label_seconds.push(t0.elapsed().as_secs_f64());
+            let mut labels = Vec::with_capacity(2);
+            for ex in examples {
+                let (nl, blob) = stored_label(&ex, w, h, &labeler);
+                if let Some(b) = blob {
+                    blobs.push(b);
+                }
+                labels.push(nl);
+            }
+            let [b, l, a] = parts;
+            let media_type = b.format.to_mime_type().to_string();
+            views.push(NewView {
+                camera: cam.camera,
+                width: w,
+                height: h,
+                before_sha256: b.sha256.clone(),
+                lifted_sha256: l.sha256.clone(),
+                after_sha256: a.sha256.clone(),
+                media_type,
+                pick: cam.pick_px,
+                place: cam.place_px,
+                labels,
+            });
+            for p in [b, l, a] {
+                blobs.push((p.sha256, p.bytes));
+            }
+        }
+        Ok(Prepared {
+            interaction: NewInteraction {
+                meta: self.meta,
+                content_sha256: self.content_sha256,
+                received_at_ms: 0,
+                views,
+            },
+            blobs,
+            label_seconds,
+        })
+    }
+}
+
+fn decode(p: &ImagePart, limits: &IngestLimits) -> Result<RgbImage, IngestError> {
+    let invalid = |e: image::ImageError| IngestError::InvalidImage {
+        part: p.name.clone(),
+        message: e.to_string(),
+    };
+    // The header is read first so a decompression bomb is refused before any allocation.
+    let (width, height) = ImageReader::with_format(Cursor::new(&p.bytes[..]), p.format)
+        .into_dimensions()
+        .map_err(invalid)?;
+    if u64::from(width) * u64::from(height) > limits.max_image_pixels {
+        return Err(IngestError::ImageTooLarge {
+            part: p.name.clone(),
+            width,
+            height,
+            limit: limits.max_image_pixels,
+        });
+    }
+    let mut reader = ImageReader::with_format(Cursor::new(&p.bytes[..]), p.format);
+    let mut lim = image::Limits::default();
+    lim.max_image_width = Some(width);
+    lim.max_image_height = Some(height);
+    // RGBA16 of the declared size is the largest buffer a decoder may legitimately need.
+    lim.max_alloc = Some(u64::from(width) * u64::from(height) * 8 + (1 << 20));
+    reader.limits(lim);
+    let img = reader.decode().map_err(invalid)?;
+    Ok(img.into_rgb8())
+}
+
+/// The stored form of one example: mask as RLE, bbox and a PNG blob (when a component was
+/// found at all; negatives with a small blob keep it for auditing).
+fn stored_label(
+    ex: &Example,
+    w: u32,
+    h: u32,
+    labeler: &str,
+) -> (NewLabel, Option<(String, Bytes)>) {
+    let reason = serde_json::to_value(ex.reason)
+        .ok()
+        .and_then(|v| v.as_str().map(str::to_string))
+        .unwrap_or_default();
+    let (bbox, rle, blob) = if ex.area > 0 {
+        let mask = Mask::from_vec(w, h, ex.mask.data.clone())
+            .expect("labeler mask has the image size; this is a bug");
+        let png = mask_png(&mask);
+        let sha = sha256_hex(&png);
+        (
+            mask.bbox(),
+            Some(mask.to_rle()),
+            Some((sha, Bytes::from(png))),
+        )
+    } else {
+        (None, None, None)
+    };
+    let nl = NewLabel {
+        kind: ex.kind,
+        outcome: ex.outcome,
+        reason,
+        area: ex.area,
+        bbox,
+        rle,
+        mask_sha256: blob.as_ref().map(|b| b.0.clone()),
+        threshold: ex.threshold,
+        noise_sigma: ex.noise_sigma,
+        labeler: labeler.to_string(),
+    };
+    (nl, blob)
+}
+
+/// A mask as an 8-bit grayscale PNG (0 / 255), fast compression.
+pub fn mask_png(mask: &Mask) -> Vec<u8> {
+    let data: Vec<u8> = mask
+        .data()
+        .iter()
+        .map(|&v| if v != 0 { 255 } else { 0 })
+        .collect();
+    encode_png(
+        &data,
+        mask.width(),
+        mask.height(),
+        image::ExtendedColorType::L8,
+    )
+}
+
+/// Encodes raw pixels as PNG with fast settings (masks and overlays are regenerated cheaply).
+pub fn encode_png(data: &[u8], w: u32, h: u32, color: image::ExtendedColorType) -> Vec<u8> {
+    use image::ImageEncoder;
+    use image::codecs::png::{CompressionType, FilterType, PngEncoder};
+    let mut out = Vec::new();
+    PngEncoder::new_with_quality(&mut out, CompressionType::Fast, FilterType::Adaptive)
+        .write_image(data, w, h, color)
+        .expect("encoding into a Vec cannot fail for a correctly sized buffer; this is a bug");
+    out
+}

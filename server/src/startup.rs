@@ -1,0 +1,103 @@
+//! Build, then run: [`Application::build`] opens the store, binds the listener (port 0 in
+//! tests) and reports the real port; [`Application::run_until_stopped`] serves until
+//! SIGINT/SIGTERM (or a given future) and then drains in-flight requests.
+
+use std::future::Future;
+use std::net::SocketAddr;
+
+use anyhow::Context;
+use tokio::net::TcpListener;
+
+use crate::config::ServerConfig;
+use crate::http::{AppState, router};
+use crate::store::Store;
+
+/// A bound, ready server.
+#[derive(Debug)]
+pub struct Application {
+    listener: TcpListener,
+    state: AppState,
+    addr: SocketAddr,
+}
+
+impl Application {
+    /// Opens the store in `config.data` (applying migrations) and binds `config.addr`.
+    pub async fn build(config: ServerConfig) -> anyhow::Result<Application> {
+        let label_config = config.load_label_config()?;
+        let store = Store::open(&config.data)
+            .await
+            .with_context(|| format!("opening the store in {}", config.data.display()))?;
+        let listener = TcpListener::bind(config.addr)
+            .await
+            .with_context(|| format!("binding {}", config.addr))?;
+        let addr = listener.local_addr().context("reading the bound address")?;
+        let state = AppState::new(store, config, label_config);
+        if !state.auth.enabled() {
+            tracing::warn!("no worker or admin tokens configured: authentication is OFF");
+        }
+        tracing::info!(%addr, data = %state.config.data.display(), labeler = %state.label_config.fingerprint(), "commonfate server ready");
+        Ok(Application {
+            listener,
+            state,
+            addr,
+        })
+    }
+
+    /// The bound address (with the real port when built with port 0).
+    pub fn addr(&self) -> SocketAddr {
+        self.addr
+    }
+
+    /// The bound port.
+    pub fn port(&self) -> u16 {
+        self.addr.port()
+    }
+
+    /// The shared state (tests inspect the store through it).
+    pub fn state(&self) -> &AppState {
+        &self.state
+    }
+
+    /// Serves until SIGINT or SIGTERM.
+    pub async fn run_until_stopped(self) -> anyhow::Result<()> {
+        self.run_until(shutdown_signal()).await
+    }
+
+    /// Serves until `stop` completes, then stops accepting, finishes in-flight requests and
+    /// closes the store.
+    pub async fn run_until(
+        self,
+        stop: impl Future<Output = ()> + Send + 'static,
+    ) -> anyhow::Result<()> {
+        let store = self.state.store.clone();
+        let app = router(self.state);
+        axum::serve(self.listener, app)
+            .with_graceful_shutdown(stop)
+            .await
+            .context("serving HTTP")?;
+        store.close().await;
+        tracing::info!("server stopped");
+        Ok(())
+    }
+}
+
+async fn shutdown_signal() {
+    let ctrl_c = async {
+        let _ = tokio::signal::ctrl_c().await;
+    };
+    #[cfg(unix)]
+    let term = async {
+        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+            Ok(mut s) => {
+                s.recv().await;
+            }
+            Err(_) => std::future::pending::<()>().await,
+        }
+    };
+    #[cfg(not(unix))]
+    let term = std::future::pending::<()>();
+    tokio::select! {
+        _ = ctrl_c => tracing::info!("SIGINT: shutting down"),
+        _ = term => tracing::info!("SIGTERM: shutting down"),
+    }
+}

@@ -1,0 +1,811 @@
+//! Interactions, their per-camera views and labels: insert (idempotent), fetch, list with
+//! filters and cursor pagination, and the labelled examples behind the COCO dataset.
+
+use commonfate_proto::mask::Rle;
+use commonfate_proto::wire::{CameraLabels, InteractionMeta, InteractionRecord, Label};
+use sqlx::{QueryBuilder, Row, Sqlite};
+
+use super::{Store, StoreError};
+use crate::label::{ExampleKind, Outcome};
+
+/// One label to store (computed by the ingest layer).
+#[derive(Debug, Clone)]
+pub struct NewLabel {
+    /// Pick or place.
+    pub kind: ExampleKind,
+    /// Positive or negative.
+    pub outcome: Outcome,
+    /// Why (snake_case of [`crate::label::Reason`]).
+    pub reason: String,
+    /// Mask area.
+    pub area: u64,
+    /// Mask bbox, when a component was found.
+    pub bbox: Option<[f64; 4]>,
+    /// Mask RLE, when a component was found.
+    pub rle: Option<Rle>,
+    /// Mask PNG blob, when a component was found.
+    pub mask_sha256: Option<String>,
+    /// Threshold used.
+    pub threshold: f32,
+    /// Estimated noise.
+    pub noise_sigma: f32,
+    /// Labeler fingerprint.
+    pub labeler: String,
+}
+
+/// One camera of an interaction to store.
+#[derive(Debug, Clone)]
+pub struct NewView {
+    /// Camera index.
+    pub camera: u32,
+    /// Image width.
+    pub width: u32,
+    /// Image height.
+    pub height: u32,
+    /// Blob names of the three images.
+    pub before_sha256: String,
+    /// See `before_sha256`.
+    pub lifted_sha256: String,
+    /// See `before_sha256`.
+    pub after_sha256: String,
+    /// `image/png` or `image/jpeg`.
+    pub media_type: String,
+    /// Pick pixel.
+    pub pick: [f64; 2],
+    /// Place pixel.
+    pub place: [f64; 2],
+    /// Pick and place labels.
+    pub labels: Vec<NewLabel>,
+}
+
+/// A validated, labelled interaction whose blobs are already durable.
+#[derive(Debug, Clone)]
+pub struct NewInteraction {
+    /// The metadata.
+    pub meta: InteractionMeta,
+    /// sha256 over the canonical meta and the parts (detects key reuse with other content).
+    pub content_sha256: String,
+    /// Server receive time, unix ms.
+    pub received_at_ms: u64,
+    /// Views, one per camera.
+    pub views: Vec<NewView>,
+}
+
+/// What [`Store::insert_interaction`] did.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Inserted {
+    /// A new row with this id.
+    Created(u64),
+    /// The key was already stored with the same content: nothing was written.
+    Existing(u64),
+    /// The key was already stored with different content: nothing was written.
+    Conflict(u64),
+}
+
+/// Filters of [`Store::list_interactions`]; `None` = no constraint.
+#[derive(Debug, Clone, Default)]
+pub struct InteractionFilter {
+    /// Only this robot.
+    pub robot_id: Option<String>,
+    /// Only interactions acting on this model version.
+    pub model_version: Option<String>,
+    /// Only this `background` tag.
+    pub background: Option<String>,
+    /// Only interactions that have this camera; also the camera `outcome` refers to (default 0).
+    pub camera: Option<u32>,
+    /// Only interactions whose label of `kind` on `camera` has this outcome.
+    pub outcome: Option<Outcome>,
+    /// Which example `outcome` refers to (default pick).
+    pub kind: Option<ExampleKind>,
+    /// `started_at_ms >= since_ms`.
+    pub since_ms: Option<u64>,
+    /// `started_at_ms < until_ms`.
+    pub until_ms: Option<u64>,
+    /// Only ids below this (cursor of the previous page; pages go newest first).
+    pub before_id: Option<u64>,
+}
+
+/// One stored view (for serving images).
+#[derive(Debug, Clone)]
+pub struct ViewRow {
+    /// Camera index.
+    pub camera: u32,
+    /// Image width.
+    pub width: u32,
+    /// Image height.
+    pub height: u32,
+    /// Blob names.
+    pub before_sha256: String,
+    /// See `before_sha256`.
+    pub lifted_sha256: String,
+    /// See `before_sha256`.
+    pub after_sha256: String,
+    /// Media type of the images.
+    pub media_type: String,
+    /// Pick pixel.
+    pub pick: [f64; 2],
+    /// Place pixel.
+    pub place: [f64; 2],
+}
+
+/// One stored label (for masks and the dataset).
+#[derive(Debug, Clone)]
+pub struct LabelRow {
+    /// Label id (also the COCO image/annotation id of the example).
+    pub id: u64,
+    /// Interaction id.
+    pub interaction_id: u64,
+    /// Camera index.
+    pub camera: u32,
+    /// Pick or place.
+    pub kind: ExampleKind,
+    /// Positive or negative.
+    pub outcome: Outcome,
+    /// Why.
+    pub reason: String,
+    /// Mask area.
+    pub area: u64,
+    /// Mask bbox.
+    pub bbox: Option<[f64; 4]>,
+    /// Mask RLE.
+    pub rle: Option<Rle>,
+    /// Mask PNG blob.
+    pub mask_sha256: Option<String>,
+}
+
+/// A labelled example joined with its image, for COCO.
+#[derive(Debug, Clone)]
+pub struct ExampleRow {
+    /// The label.
+    pub label: LabelRow,
+    /// Image size.
+    pub width: u32,
+    /// Image size.
+    pub height: u32,
+    /// The image the mask is on (`before` for pick, `after` for place).
+    pub image_sha256: String,
+    /// Its media type.
+    pub media_type: String,
+    /// Background tag of the interaction.
+    pub background: Option<String>,
+    /// Robot.
+    pub robot_id: String,
+}
+
+/// Filters of [`Store::list_examples`].
+#[derive(Debug, Clone, Default)]
+pub struct ExampleFilter {
+    /// Only this outcome (the dataset uses positives).
+    pub outcome: Option<Outcome>,
+    /// Only this camera.
+    pub camera: Option<u32>,
+    /// Only this kind.
+    pub kind: Option<ExampleKind>,
+    /// Only label ids above this (pagination, ascending).
+    pub after_id: Option<u64>,
+    /// At most this many.
+    pub limit: Option<u32>,
+}
+
+fn parse_kind(s: &str) -> Result<ExampleKind, StoreError> {
+    match s {
+        "pick" => Ok(ExampleKind::Pick),
+        "place" => Ok(ExampleKind::Place),
+        o => Err(StoreError::Corrupt(format!("label kind {o:?}"))),
+    }
+}
+
+fn parse_outcome(s: &str) -> Result<Outcome, StoreError> {
+    match s {
+        "positive" => Ok(Outcome::Positive),
+        "negative" => Ok(Outcome::Negative),
+        o => Err(StoreError::Corrupt(format!("label outcome {o:?}"))),
+    }
+}
+
+fn json_opt<T: serde::de::DeserializeOwned>(s: Option<String>) -> Result<Option<T>, StoreError> {
+    s.map(|s| serde_json::from_str(&s).map_err(|e| StoreError::Corrupt(e.to_string())))
+        .transpose()
+}
+
+fn label_from_row(r: &sqlx::sqlite::SqliteRow) -> Result<LabelRow, StoreError> {
+    Ok(LabelRow {
+        id: r.try_get::<i64, _>("id")? as u64,
+        interaction_id: r.try_get::<i64, _>("interaction_id")? as u64,
+        camera: r.try_get::<i64, _>("camera")? as u32,
+        kind: parse_kind(r.try_get("kind")?)?,
+        outcome: parse_outcome(r.try_get("outcome")?)?,
+        reason: r.try_get("reason")?,
+        area: r.try_get::<i64, _>("area")? as u64,
+        bbox: json_opt(r.try_get("bbox_json")?)?,
+        rle: json_opt(r.try_get("rle_json")?)?,
+        mask_sha256: r.try_get("mask_sha256")?,
+    })
+}
+
+const LABEL_COLS: &str = "l.id, l.interaction_id, l.camera, l.kind, l.outcome, l.reason, l.area, \
+                          l.bbox_json, l.rle_json, l.mask_sha256";
+
+impl Store {
+    /// Stores an interaction with its views and labels in one transaction, unless its
+    /// idempotency key is already stored (then nothing is written).
+    #[tracing::instrument(skip_all, fields(key = %new.meta.idempotency_key))]
+    pub async fn insert_interaction(&self, new: &NewInteraction) -> Result<Inserted, StoreError> {
+        let _guard = self.write_lock.lock().await;
+        if let Some((id, sha)) = self.find_key(&new.meta.idempotency_key).await? {
+            return Ok(if sha == new.content_sha256 {
+                Inserted::Existing(id)
+            } else {
+                Inserted::Conflict(id)
+            });
+        }
+        let meta = &new.meta;
+        let meta_json =
+            serde_json::to_string(meta).expect("InteractionMeta serialises; this is a bug");
+        let now = new.received_at_ms as i64;
+        let mut tx = self.pool.begin().await?;
+        sqlx::query(
+            "INSERT INTO robots (id, first_seen_ms, last_seen_ms) VALUES (?1, ?2, ?2) \
+             ON CONFLICT(id) DO UPDATE SET last_seen_ms = max(last_seen_ms, excluded.last_seen_ms)",
+        )
+        .bind(&meta.robot_id)
+        .bind(now)
+        .execute(&mut *tx)
+        .await?;
+        let id: i64 = sqlx::query_scalar(
+            "INSERT INTO interactions (idempotency_key, content_sha256, robot_id, model_version, \
+             background, started_at_ms, finished_at_ms, received_at_ms, meta_json, num_cameras) \
+             VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?) RETURNING id",
+        )
+        .bind(&meta.idempotency_key)
+        .bind(&new.content_sha256)
+        .bind(&meta.robot_id)
+        .bind(&meta.model_version)
+        .bind(meta.tags.get("background").cloned())
+        .bind(meta.started_at_ms as i64)
+        .bind(meta.finished_at_ms as i64)
+        .bind(now)
+        .bind(&meta_json)
+        .bind(new.views.len() as i64)
+        .fetch_one(&mut *tx)
+        .await?;
+        for v in &new.views {
+            sqlx::query(
+                "INSERT INTO views (interaction_id, camera, width, height, before_sha256, \
+                 lifted_sha256, after_sha256, media_type, pick_x, pick_y, place_x, place_y) \
+                 VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+            )
+            .bind(id)
+            .bind(i64::from(v.camera))
+            .bind(i64::from(v.width))
+            .bind(i64::from(v.height))
+            .bind(&v.before_sha256)
+            .bind(&v.lifted_sha256)
+            .bind(&v.after_sha256)
+            .bind(&v.media_type)
+            .bind(v.pick[0])
+            .bind(v.pick[1])
+            .bind(v.place[0])
+            .bind(v.place[1])
+            .execute(&mut *tx)
+            .await?;
+            for l in &v.labels {
+                sqlx::query(
+                    "INSERT INTO labels (interaction_id, camera, kind, outcome, reason, area, \
+                     bbox_json, rle_json, mask_sha256, threshold, noise_sigma, labeler) \
+                     VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                )
+                .bind(id)
+                .bind(i64::from(v.camera))
+                .bind(l.kind.as_str())
+                .bind(l.outcome.as_str())
+                .bind(&l.reason)
+                .bind(l.area as i64)
+                .bind(
+                    l.bbox
+                        .map(|b| serde_json::to_string(&b).expect("bbox serialises")),
+                )
+                .bind(
+                    l.rle
+                        .as_ref()
+                        .map(|r| serde_json::to_string(r).expect("rle serialises")),
+                )
+                .bind(&l.mask_sha256)
+                .bind(f64::from(l.threshold))
+                .bind(f64::from(l.noise_sigma))
+                .bind(&l.labeler)
+                .execute(&mut *tx)
+                .await?;
+            }
+        }
+        tx.commit().await?;
+        Ok(Inserted::Created(id as u64))
+    }
+
+    /// The id and content hash stored under an idempotency key.
+    pub async fn find_key(&self, key: &str) -> Result<Option<(u64, String)>, StoreError> {
+        let row =
+            sqlx::query("SELECT id, content_sha256 FROM interactions WHERE idempotency_key = ?")
+                .bind(key)
+                .fetch_optional(&self.pool)
+                .await?;
+        row.map(|r| -> Result<_, StoreError> {
+            Ok((r.try_get::<i64, _>(0)? as u64, r.try_get(1)?))
+        })
+        .transpose()
+    }
+
+    /// One interaction with its labels.
+    #[tracing::instrument(skip(self))]
+    pub async fn get_interaction(&self, id: u64) -> Result<Option<InteractionRecord>, StoreError> {
+        let row =
+            sqlx::query("SELECT id, received_at_ms, meta_json FROM interactions WHERE id = ?")
+                .bind(id as i64)
+                .fetch_optional(&self.pool)
+                .await?;
+        let Some(row) = row else { return Ok(None) };
+        let mut recs = self.records_from_rows(vec![row]).await?;
+        Ok(recs.pop())
+    }
+
+    async fn records_from_rows(
+        &self,
+        rows: Vec<sqlx::sqlite::SqliteRow>,
+    ) -> Result<Vec<InteractionRecord>, StoreError> {
+        if rows.is_empty() {
+            return Ok(Vec::new());
+        }
+        let mut records = Vec::with_capacity(rows.len());
+        for r in &rows {
+            let meta: InteractionMeta = serde_json::from_str(r.try_get("meta_json")?)
+                .map_err(|e| StoreError::Corrupt(format!("meta_json: {e}")))?;
+            records.push(InteractionRecord {
+                id: r.try_get::<i64, _>("id")? as u64,
+                received_at_ms: r.try_get::<i64, _>("received_at_ms")? as u64,
+                meta,
+                labels: Vec::new(),
+            });
+        }
+        let mut qb: QueryBuilder<Sqlite> = QueryBuilder::new(format!(
+            "SELECT {LABEL_COLS} FROM labels l WHERE l.interaction_id IN ("
+        ));
+        let mut sep = qb.separated(", ");
+        for rec in &records {
+            sep.push_bind(rec.id as i64);
+        }
+        qb.push(") ORDER BY l.interaction_id, l.camera, l.kind");
+        let label_rows = qb.build().fetch_all(&self.pool).await?;
+        for lr in &label_rows {
+            let l = label_from_row(lr)?;
+            let rec = records
+                .iter_mut()
+                .find(|r| r.id == l.interaction_id)
+                .expect("label of a fetched interaction; this is a bug");
+            let wire_label = Label {
+                positive: l.outcome == Outcome::Positive,
+                mask_area: l.area,
+                mask: l.rle.clone(),
+            };
+            let pos = rec.labels.iter().position(|c| c.camera == l.camera);
+            let idx = match pos {
+                Some(i) => i,
+                None => {
+                    let empty = Label {
+                        positive: false,
+                        mask_area: 0,
+                        mask: None,
+                    };
+                    rec.labels.push(CameraLabels {
+                        camera: l.camera,
+                        pick: empty.clone(),
+                        place: empty,
+                    });
+                    rec.labels.len() - 1
+                }
+            };
+            match l.kind {
+                ExampleKind::Pick => rec.labels[idx].pick = wire_label,
+                ExampleKind::Place => rec.labels[idx].place = wire_label,
+            }
+        }
+        Ok(records)
+    }
+
+    /// A page of interactions, newest first, matching `filter`; `limit` at most.
+    #[tracing::instrument(skip_all, fields(limit))]
+    pub async fn list_interactions(
+        &self,
+        filter: &InteractionFilter,
+        limit: u32,
+    ) -> Result<Vec<InteractionRecord>, StoreError> {
+        let mut qb: QueryBuilder<Sqlite> = QueryBuilder::new(
+            "SELECT i.id, i.received_at_ms, i.meta_json FROM interactions i WHERE 1=1",
+        );
+        if let Some(r) = &filter.robot_id {
+            qb.push(" AND i.robot_id = ").push_bind(r.clone());
+        }
+        if let Some(m) = &filter.model_version {
+            qb.push(" AND i.model_version = ").push_bind(m.clone());
+        }
+        if let Some(b) = &filter.background {
+            qb.push(" AND i.background = ").push_bind(b.clone());
+        }
+        if let Some(s) = filter.since_ms {
+            qb.push(" AND i.started_at_ms >= ").push_bind(s as i64);
+        }
+        if let Some(u) = filter.until_ms {
+            qb.push(" AND i.started_at_ms < ").push_bind(u as i64);
+        }
+        if let Some(c) = filter.before_id {
+            qb.push(" AND i.id < ").push_bind(c as i64);
+        }
+        if let Some(cam) = filter.camera {
+            qb.push(
+                " AND EXISTS (SELECT 1 FROM views v WHERE v.interaction_id = i.id AND v.camera = ",
+            )
+            .push_bind(i64::from(cam))
+            .push(")");
+        }
+        if let Some(o) = filter.outcome {
+            let cam = filter.camera.unwrap_or(0);
+            let kind = filter.kind.unwrap_or(ExampleKind::Pick);
+            qb.push(
+                " AND EXISTS (SELECT 1 FROM labels l WHERE l.interaction_id = i.id AND l.camera = ",
+            )
+            .push_bind(i64::from(cam))
+            .push(" AND l.kind = ")
+            .push_bind(kind.as_str())
+            .push(" AND l.outcome = ")
+            .push_bind(o.as_str())
+            .push(")");
+        }
+        qb.push(" ORDER BY i.id DESC LIMIT ")
+            .push_bind(i64::from(limit));
+        let rows = qb.build().fetch_all(&self.pool).await?;
+        self.records_from_rows(rows).await
+    }
+
+    /// One stored view.
+    pub async fn get_view(&self, id: u64, camera: u32) -> Result<Option<ViewRow>, StoreError> {
+        let row = sqlx::query(
+            "SELECT camera, width, height, before_sha256, lifted_sha256, after_sha256, media_type, \
+             pick_x, pick_y, place_x, place_y FROM views WHERE interaction_id = ? AND camera = ?",
+        )
+        .bind(id as i64)
+        .bind(i64::from(camera))
+        .fetch_optional(&self.pool)
+        .await?;
+        row.map(|r| -> Result<ViewRow, StoreError> {
+            Ok(ViewRow {
+                camera: r.try_get::<i64, _>(0)? as u32,
+                width: r.try_get::<i64, _>(1)? as u32,
+                height: r.try_get::<i64, _>(2)? as u32,
+                before_sha256: r.try_get(3)?,
+                lifted_sha256: r.try_get(4)?,
+                after_sha256: r.try_get(5)?,
+                media_type: r.try_get(6)?,
+                pick: [r.try_get(7)?, r.try_get(8)?],
+                place: [r.try_get(9)?, r.try_get(10)?],
+            })
+        })
+        .transpose()
+    }
+
+    /// One stored label.
+    pub async fn get_label(
+        &self,
+        id: u64,
+        camera: u32,
+        kind: ExampleKind,
+    ) -> Result<Option<LabelRow>, StoreError> {
+        let row = sqlx::query(&format!(
+            "SELECT {LABEL_COLS} FROM labels l WHERE l.interaction_id = ? AND l.camera = ? AND l.kind = ?"
+        ))
+        .bind(id as i64)
+        .bind(i64::from(camera))
+        .bind(kind.as_str())
+        .fetch_optional(&self.pool)
+        .await?;
+        row.as_ref().map(label_from_row).transpose()
+    }
+
+    /// Labelled examples with their images, ascending by label id.
+    pub async fn list_examples(
+        &self,
+        filter: &ExampleFilter,
+    ) -> Result<Vec<ExampleRow>, StoreError> {
+        let mut qb: QueryBuilder<Sqlite> = QueryBuilder::new(format!(
+            "SELECT {LABEL_COLS}, v.width, v.height, v.media_type, \
+             CASE l.kind WHEN 'pick' THEN v.before_sha256 ELSE v.after_sha256 END AS image_sha256, \
+             i.background, i.robot_id \
+             FROM labels l JOIN views v ON v.interaction_id = l.interaction_id AND v.camera = l.camera \
+             JOIN interactions i ON i.id = l.interaction_id WHERE 1=1"
+        ));
+        if let Some(o) = filter.outcome {
+            qb.push(" AND l.outcome = ").push_bind(o.as_str());
+        }
+        if let Some(c) = filter.camera {
+            qb.push(" AND l.camera = ").push_bind(i64::from(c));
+        }
+        if let Some(k) = filter.kind {
+            qb.push(" AND l.kind = ").push_bind(k.as_str());
+        }
+        if let Some(a) = filter.after_id {
+            qb.push(" AND l.id > ").push_bind(a as i64);
+        }
+        qb.push(" ORDER BY l.id");
+        if let Some(n) = filter.limit {
+            qb.push(" LIMIT ").push_bind(i64::from(n));
+        }
+        let rows = qb.build().fetch_all(&self.pool).await?;
+        rows.iter()
+            .map(|r| -> Result<ExampleRow, StoreError> {
+                Ok(ExampleRow {
+                    label: label_from_row(r)?,
+                    width: r.try_get::<i64, _>("width")? as u32,
+                    height: r.try_get::<i64, _>("height")? as u32,
+                    image_sha256: r.try_get("image_sha256")?,
+                    media_type: r.try_get("media_type")?,
+                    background: r.try_get("background")?,
+                    robot_id: r.try_get("robot_id")?,
+                })
+            })
+            .collect()
+    }
+
+    /// Deletes an interaction with its views and labels (blobs stay: they are content
+    /// addressed and may be shared). Returns whether it existed.
+    pub async fn delete_interaction(&self, id: u64) -> Result<bool, StoreError> {
+        let _guard = self.write_lock.lock().await;
+        let mut tx = self.pool.begin().await?;
+        // Explicit order instead of relying on cascades through the composite key.
+        sqlx::query("DELETE FROM labels WHERE interaction_id = ?")
+            .bind(id as i64)
+            .execute(&mut *tx)
+            .await?;
+        sqlx::query("DELETE FROM views WHERE interaction_id = ?")
+            .bind(id as i64)
+            .execute(&mut *tx)
+            .await?;
+        let n = sqlx::query("DELETE FROM interactions WHERE id = ?")
+            .bind(id as i64)
+            .execute(&mut *tx)
+            .await?
+            .rows_affected();
+        tx.commit().await?;
+        Ok(n > 0)
+    }
+
+    /// Number of stored interactions.
+    pub async fn count_interactions(&self) -> Result<u64, StoreError> {
+        let n: i64 = sqlx::query_scalar("SELECT count(*) FROM interactions")
+            .fetch_one(&self.pool)
+            .await?;
+        Ok(n as u64)
+    }
+
+    /// Every blob name referenced by a row (images and masks), for integrity checks.
+    pub async fn referenced_blobs(&self) -> Result<Vec<String>, StoreError> {
+        let rows: Vec<String> = sqlx::query_scalar(
+            "SELECT before_sha256 FROM views UNION SELECT lifted_sha256 FROM views \
+             UNION SELECT after_sha256 FROM views \
+             UNION SELECT mask_sha256 FROM labels WHERE mask_sha256 IS NOT NULL",
+        )
+        .fetch_all(&self.pool)
+        .await?;
+        Ok(rows)
+    }
+
+    /// All idempotency keys (for the crash test and the worker's reconciliation).
+    pub async fn idempotency_keys(&self) -> Result<Vec<String>, StoreError> {
+        Ok(
+            sqlx::query_scalar("SELECT idempotency_key FROM interactions ORDER BY id")
+                .fetch_all(&self.pool)
+                .await?,
+        )
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::store::BlobStore;
+    use sqlx::SqlitePool;
+    use std::collections::BTreeMap;
+
+    fn meta(key: &str, robot: &str, bg: &str, t: u64) -> InteractionMeta {
+        InteractionMeta {
+            idempotency_key: key.into(),
+            robot_id: robot.into(),
+            model_version: Some("m1".into()),
+            hypothesis: None,
+            cameras: vec![commonfate_proto::wire::CameraMeta {
+                camera: 0,
+                pick_px: [10.0, 10.0],
+                place_px: [20.0, 20.0],
+            }],
+            gripper_angle_rad: 0.0,
+            started_at_ms: t,
+            finished_at_ms: t + 5,
+            tags: BTreeMap::from([("background".to_string(), bg.to_string())]),
+        }
+    }
+
+    fn new(key: &str, robot: &str, bg: &str, t: u64, positive: bool) -> NewInteraction {
+        let outcome = if positive {
+            Outcome::Positive
+        } else {
+            Outcome::Negative
+        };
+        let label = |kind| NewLabel {
+            kind,
+            outcome,
+            reason: "moved".into(),
+            area: 1200,
+            bbox: Some([1.0, 2.0, 30.0, 40.0]),
+            rle: Some(Rle::empty(4, 4)),
+            mask_sha256: Some(sha256_hex(format!("mask-{key}").as_bytes())),
+            threshold: 12.0,
+            noise_sigma: 1.5,
+            labeler: "test".into(),
+        };
+        NewInteraction {
+            meta: meta(key, robot, bg, t),
+            content_sha256: format!("c-{key}"),
+            received_at_ms: t + 10,
+            views: vec![NewView {
+                camera: 0,
+                width: 4,
+                height: 4,
+                before_sha256: sha256_hex(b"b"),
+                lifted_sha256: sha256_hex(b"l"),
+                after_sha256: sha256_hex(b"a"),
+                media_type: "image/png".into(),
+                pick: [10.0, 10.0],
+                place: [20.0, 20.0],
+                labels: vec![label(ExampleKind::Pick), label(ExampleKind::Place)],
+            }],
+        }
+    }
+
+    use super::super::sha256_hex;
+
+    fn store(pool: SqlitePool) -> (Store, tempfile::TempDir) {
+        let dir = tempfile::tempdir().unwrap();
+        let blobs = BlobStore::open(dir.path()).unwrap();
+        (Store::from_parts(pool, blobs), dir)
+    }
+
+    #[sqlx::test(migrations = "../migrations")]
+    async fn insert_is_idempotent_and_detects_conflicts(pool: SqlitePool) {
+        let (s, _d) = store(pool);
+        let a = new("k1", "r1", "wood", 1000, true);
+        let Inserted::Created(id) = s.insert_interaction(&a).await.unwrap() else {
+            panic!("first insert must create")
+        };
+        assert_eq!(
+            s.insert_interaction(&a).await.unwrap(),
+            Inserted::Existing(id)
+        );
+        let mut other = a.clone();
+        other.content_sha256 = "different".into();
+        assert_eq!(
+            s.insert_interaction(&other).await.unwrap(),
+            Inserted::Conflict(id)
+        );
+        assert_eq!(s.count_interactions().await.unwrap(), 1);
+        let rec = s.get_interaction(id).await.unwrap().unwrap();
+        assert_eq!(rec.meta, a.meta);
+        assert_eq!(rec.labels.len(), 1);
+        assert!(rec.labels[0].pick.positive && rec.labels[0].place.positive);
+        assert_eq!(rec.labels[0].pick.mask_area, 1200);
+        assert!(s.get_interaction(id + 1).await.unwrap().is_none());
+    }
+
+    #[sqlx::test(migrations = "../migrations")]
+    async fn list_filters_and_paginates(pool: SqlitePool) {
+        let (s, _d) = store(pool);
+        for i in 0..10u64 {
+            let robot = if i % 2 == 0 { "even" } else { "odd" };
+            let bg = if i < 5 { "wood" } else { "cloth" };
+            s.insert_interaction(&new(
+                &format!("k{i}"),
+                robot,
+                bg,
+                1000 + i * 100,
+                i % 3 == 0,
+            ))
+            .await
+            .unwrap();
+        }
+        let all = s
+            .list_interactions(&InteractionFilter::default(), 100)
+            .await
+            .unwrap();
+        assert_eq!(all.len(), 10);
+        assert!(all.windows(2).all(|w| w[0].id > w[1].id), "newest first");
+        let f = InteractionFilter {
+            robot_id: Some("even".into()),
+            ..Default::default()
+        };
+        assert_eq!(s.list_interactions(&f, 100).await.unwrap().len(), 5);
+        let f = InteractionFilter {
+            background: Some("cloth".into()),
+            ..Default::default()
+        };
+        assert_eq!(s.list_interactions(&f, 100).await.unwrap().len(), 5);
+        let f = InteractionFilter {
+            outcome: Some(Outcome::Positive),
+            ..Default::default()
+        };
+        assert_eq!(s.list_interactions(&f, 100).await.unwrap().len(), 4); // 0,3,6,9
+        let f = InteractionFilter {
+            since_ms: Some(1200),
+            until_ms: Some(1500),
+            ..Default::default()
+        };
+        assert_eq!(s.list_interactions(&f, 100).await.unwrap().len(), 3);
+        let f = InteractionFilter {
+            camera: Some(1),
+            ..Default::default()
+        };
+        assert!(s.list_interactions(&f, 100).await.unwrap().is_empty());
+        let f = InteractionFilter {
+            model_version: Some("nope".into()),
+            ..Default::default()
+        };
+        assert!(s.list_interactions(&f, 100).await.unwrap().is_empty());
+        // pagination by cursor visits every row once
+        let mut seen = Vec::new();
+        let mut f = InteractionFilter::default();
+        loop {
+            let page = s.list_interactions(&f, 3).await.unwrap();
+            if page.is_empty() {
+                break;
+            }
+            f.before_id = Some(page.last().unwrap().id);
+            seen.extend(page.into_iter().map(|r| r.id));
+        }
+        assert_eq!(seen, all.iter().map(|r| r.id).collect::<Vec<_>>());
+    }
+
+    #[sqlx::test(migrations = "../migrations")]
+    async fn examples_and_blob_references(pool: SqlitePool) {
+        let (s, _d) = store(pool);
+        s.insert_interaction(&new("a", "r", "wood", 1, true))
+            .await
+            .unwrap();
+        s.insert_interaction(&new("b", "r", "wood", 2, false))
+            .await
+            .unwrap();
+        let pos = s
+            .list_examples(&ExampleFilter {
+                outcome: Some(Outcome::Positive),
+                ..Default::default()
+            })
+            .await
+            .unwrap();
+        assert_eq!(pos.len(), 2);
+        assert_eq!(
+            pos[0].image_sha256,
+            sha256_hex(b"b"),
+            "pick mask is on before"
+        );
+        assert_eq!(
+            pos[1].image_sha256,
+            sha256_hex(b"a"),
+            "place mask is on after"
+        );
+        let refs = s.referenced_blobs().await.unwrap();
+        assert_eq!(refs.len(), 5); // 3 images shared + 2 masks
+        assert_eq!(s.idempotency_keys().await.unwrap(), vec!["a", "b"]);
+        let l = s
+            .get_label(1, 0, ExampleKind::Place)
+            .await
+            .unwrap()
+            .unwrap();
+        assert_eq!(l.kind, ExampleKind::Place);
+        assert!(s.get_view(1, 0).await.unwrap().is_some());
+        assert!(s.get_view(1, 3).await.unwrap().is_none());
+    }
+}

@@ -1,0 +1,225 @@
+//! Crash test of the ingest path: SIGKILL the real server binary during a stream of
+//! concurrent uploads, restart it on the same data directory, and check that
+//! - every stored row's images and masks are served (its blobs exist),
+//! - every blob under its final name is complete (its bytes hash to its name),
+//! - re-sending every upload (acknowledged or not) completes the set with no duplicates.
+//!
+//! Talks plain HTTP/1.0 over std sockets (no client dependency).
+
+use std::collections::BTreeSet;
+use std::io::{BufRead, BufReader, Read, Write};
+use std::net::TcpStream;
+use std::path::Path;
+use std::process::{Child, Command, Stdio};
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use commonfate_server::store::sha256_hex;
+use commonfate_server::synth::{SynthInteraction, multipart_body};
+
+fn start(data: &Path) -> (Child, String) {
+    let mut child = Command::new(env!("CARGO_BIN_EXE_commonfate"))
+        .args(["serve", "--data"])
+        .arg(data)
+        .args(["--addr", "127.0.0.1:0"])
+        .env("RUST_LOG", "warn")
+        .env("NO_COLOR", "1")
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()
+        .expect("spawn commonfate serve");
+    let stdout = child.stdout.take().unwrap();
+    let mut line = String::new();
+    BufReader::new(stdout).read_line(&mut line).unwrap();
+    let addr = line
+        .trim()
+        .strip_prefix("commonfate listening on http://")
+        .unwrap_or_else(|| panic!("unexpected first line {line:?}"))
+        .to_string();
+    (child, addr)
+}
+
+/// One HTTP/1.0 request; returns (status, body).
+fn request(
+    addr: &str,
+    method: &str,
+    path: &str,
+    ctype: Option<&str>,
+    body: &[u8],
+) -> std::io::Result<(u16, Vec<u8>)> {
+    let mut s = TcpStream::connect(addr)?;
+    s.set_read_timeout(Some(Duration::from_secs(30)))?;
+    let mut head = format!(
+        "{method} {path} HTTP/1.0\r\nHost: {addr}\r\nContent-Length: {}\r\n",
+        body.len()
+    );
+    if let Some(ct) = ctype {
+        head.push_str(&format!("Content-Type: {ct}\r\n"));
+    }
+    head.push_str("\r\n");
+    s.write_all(head.as_bytes())?;
+    s.write_all(body)?;
+    let mut resp = Vec::new();
+    s.read_to_end(&mut resp)?;
+    let split = resp
+        .windows(4)
+        .position(|w| w == b"\r\n\r\n")
+        .ok_or_else(|| std::io::Error::other("no header end"))?;
+    let status = std::str::from_utf8(&resp[..split])
+        .ok()
+        .and_then(|h| h.split_whitespace().nth(1))
+        .and_then(|c| c.parse().ok())
+        .ok_or_else(|| std::io::Error::other("bad status line"))?;
+    Ok((status, resp[split + 4..].to_vec()))
+}
+
+fn upload(addr: &str, s: &SynthInteraction) -> std::io::Result<u16> {
+    let boundary = "crashtestboundary";
+    let body = multipart_body(&s.parts(), boundary);
+    Ok(request(
+        addr,
+        "POST",
+        "/interactions",
+        Some(&format!("multipart/form-data; boundary={boundary}")),
+        &body,
+    )?
+    .0)
+}
+
+fn all_interactions(addr: &str) -> Vec<serde_json::Value> {
+    let mut out = Vec::new();
+    let mut cursor: Option<String> = None;
+    loop {
+        let path = match &cursor {
+            Some(c) => format!("/interactions?limit=100&cursor={c}"),
+            None => "/interactions?limit=100".to_string(),
+        };
+        let (st, body) = request(addr, "GET", &path, None, b"").unwrap();
+        assert_eq!(st, 200);
+        let page: serde_json::Value = serde_json::from_slice(&body).unwrap();
+        out.extend(page["items"].as_array().unwrap().iter().cloned());
+        match page.get("next_cursor").and_then(|c| c.as_str()) {
+            Some(c) => cursor = Some(c.to_string()),
+            None => return out,
+        }
+    }
+}
+
+#[test]
+fn sigkill_during_uploads_loses_nothing_and_duplicates_nothing() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("data");
+    const N: usize = 36;
+    let uploads: Arc<Vec<SynthInteraction>> = Arc::new(
+        (0..N as u64)
+            .map(|i| SynthInteraction::generate(1000 + i, 2, 200, 150))
+            .collect(),
+    );
+
+    let (mut child, addr) = start(&data);
+    let acked = Arc::new(Mutex::new(BTreeSet::new()));
+    let next = Arc::new(AtomicUsize::new(0));
+    let threads: Vec<_> = (0..3)
+        .map(|_| {
+            let (uploads, acked, next, addr) =
+                (uploads.clone(), acked.clone(), next.clone(), addr.clone());
+            std::thread::spawn(move || {
+                loop {
+                    let i = next.fetch_add(1, Ordering::SeqCst);
+                    if i >= N {
+                        return;
+                    }
+                    match upload(&addr, &uploads[i]) {
+                        Ok(201) => {
+                            acked.lock().unwrap().insert(i);
+                        }
+                        Ok(other) => panic!("upload {i}: status {other}"),
+                        Err(_) => {} // the server died under us: unacknowledged
+                    }
+                }
+            })
+        })
+        .collect();
+    // Kill once a third is acknowledged, while the other uploads are in flight.
+    let deadline = Instant::now() + Duration::from_secs(120);
+    while acked.lock().unwrap().len() < N / 3 {
+        assert!(Instant::now() < deadline, "uploads too slow");
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    child.kill().unwrap(); // SIGKILL
+    child.wait().unwrap();
+    for t in threads {
+        t.join().unwrap();
+    }
+    let acked_before = acked.lock().unwrap().clone();
+    assert!(acked_before.len() < N, "the kill must interrupt the stream");
+
+    let (mut child, addr) = start(&data);
+    // Every stored row is complete: its images and masks are served.
+    let stored = all_interactions(&addr);
+    assert!(
+        stored.len() >= acked_before.len(),
+        "an acknowledged upload was lost"
+    );
+    for rec in &stored {
+        let id = rec["id"].as_u64().unwrap();
+        for cam in 0..2 {
+            for name in ["before", "lifted", "after", "pick_mask", "place_mask"] {
+                let (st, body) = request(
+                    &addr,
+                    "GET",
+                    &format!("/interactions/{id}/cameras/{cam}/{name}"),
+                    None,
+                    b"",
+                )
+                .unwrap();
+                assert_eq!(st, 200, "interaction {id} camera {cam} {name}");
+                assert!(!body.is_empty());
+            }
+        }
+    }
+    // No blob under its final name is half-written.
+    let blobs = data.join("blobs");
+    let mut n_blobs = 0;
+    for shard in std::fs::read_dir(&blobs).unwrap() {
+        let shard = shard.unwrap();
+        if shard.file_name() == "tmp" {
+            continue;
+        }
+        for f in std::fs::read_dir(shard.path()).unwrap() {
+            let f = f.unwrap();
+            let bytes = std::fs::read(f.path()).unwrap();
+            assert_eq!(
+                sha256_hex(&bytes),
+                f.file_name().to_string_lossy(),
+                "blob content does not match its name"
+            );
+            n_blobs += 1;
+        }
+    }
+    assert!(n_blobs > 0);
+
+    // Re-send everything: acknowledged ones answer 200, the rest complete the set.
+    for (i, u) in uploads.iter().enumerate() {
+        let st = upload(&addr, u).unwrap();
+        if acked_before.contains(&i) {
+            assert_eq!(st, 200, "acknowledged upload {i} re-sent");
+        } else {
+            assert!(st == 200 || st == 201, "upload {i}: {st}");
+        }
+    }
+    let stored = all_interactions(&addr);
+    assert_eq!(stored.len(), N, "exactly one row per upload");
+    let keys: BTreeSet<String> = stored
+        .iter()
+        .map(|r| r["meta"]["idempotency_key"].as_str().unwrap().to_string())
+        .collect();
+    let want: BTreeSet<String> = uploads
+        .iter()
+        .map(|u| u.meta.idempotency_key.clone())
+        .collect();
+    assert_eq!(keys, want);
+    child.kill().unwrap();
+    child.wait().unwrap();
+}
