@@ -14,6 +14,8 @@ struct Cli {
 enum Command {
     /// The simulated tabletop world: COCO benchmark sets, previews, pick statistics.
     Sim(commonfate_worker::sim::cli::SimArgs),
+    /// Run a robot worker (sim or HTTP robot bridge): segment, pick, place, spool, upload.
+    Work(commonfate_worker::cli_work::WorkArgs),
     /// Run the server (interaction store, labeling, dataset API).
     Serve(commonfate_server::cli::ServeArgs),
     /// Export the self-labelled examples of a server data dir as a COCO directory.
@@ -33,6 +35,7 @@ fn main() -> anyhow::Result<()> {
     let cli = Cli::parse();
     match cli.command {
         Command::Sim(args) => commonfate_worker::sim::cli::run(args),
+        Command::Work(args) => commonfate_worker::cli_work::run(args),
         Command::Serve(args) => commonfate_server::cli::serve(args),
         Command::Export(args) => commonfate_server::cli::export(args),
         Command::BenchIngest(args) => commonfate_server::bench::run(args),

@@ -1,0 +1,178 @@
+//! [`SimRobot`]: the [`Robot`] trait over the simulated tabletop ([`World`]). The
+//! calibration is the rig's homographies; the automatic reset is driven by the daemon
+//! (the world's own reset interval is switched off so it never resets twice), while
+//! background changes stay with the world's `maintain()`.
+
+use std::collections::BTreeMap;
+
+use super::{Calibration, Frame, PickFeedback, Robot, RobotError};
+use crate::sim::{ARENA_H, ARENA_W, IMAGE_H, IMAGE_W, PickOutcome, World, WorldConfig};
+
+/// The simulated robot.
+#[derive(Debug)]
+pub struct SimRobot {
+    id: String,
+    world: World,
+    calibration: Calibration,
+    cameras: usize,
+}
+
+impl SimRobot {
+    /// A sim robot named `id` over a new world from `config` and `seed`, using the first
+    /// `cameras` cameras of the rig (1..=4).
+    pub fn new(
+        id: impl Into<String>,
+        mut config: WorldConfig,
+        seed: u64,
+        cameras: usize,
+    ) -> Result<SimRobot, RobotError> {
+        // The daemon calls `reset()` on its own schedule.
+        config.reset_interval = 0;
+        let world = World::try_new(config, seed)
+            .map_err(|e| RobotError::InvalidCommand(format!("world configuration: {e}")))?;
+        if cameras == 0 || cameras > world.num_cameras() {
+            return Err(RobotError::InvalidCommand(format!(
+                "the simulated rig has 1..={} cameras, not {cameras}",
+                world.num_cameras()
+            )));
+        }
+        let rig = crate::sim::camera::rig();
+        let cams: Vec<(u32, u32, [f64; 9])> = rig[..cameras]
+            .iter()
+            .map(|c| (IMAGE_W, IMAGE_H, c.arena_to_image.m))
+            .collect();
+        let calibration = Calibration::new(f64::from(ARENA_W), f64::from(ARENA_H), &cams)?;
+        Ok(SimRobot {
+            id: id.into(),
+            world,
+            calibration,
+            cameras,
+        })
+    }
+
+    /// The simulated world (ground truth for tests and statistics).
+    pub fn world(&self) -> &World {
+        &self.world
+    }
+}
+
+fn outcome_tag(o: PickOutcome) -> &'static str {
+    match o {
+        PickOutcome::Nothing => "nothing",
+        PickOutcome::Missed { nudged: false } => "missed",
+        PickOutcome::Missed { nudged: true } => "nudged",
+        PickOutcome::Grasped => "grasped",
+        PickOutcome::GraspedWithNeighbour => "grasped_with_neighbour",
+    }
+}
+
+impl Robot for SimRobot {
+    fn id(&self) -> &str {
+        &self.id
+    }
+
+    fn calibration(&self) -> &Calibration {
+        &self.calibration
+    }
+
+    fn capture(&mut self, cam: usize) -> Result<Frame, RobotError> {
+        if cam >= self.cameras {
+            return Err(RobotError::NoSuchCamera {
+                camera: cam,
+                count: self.cameras,
+            });
+        }
+        Ok(Frame::from_rgb(&self.world.capture(cam)))
+    }
+
+    fn pick(&mut self, xy: [f64; 2], angle: f64) -> Result<PickFeedback, RobotError> {
+        if !(xy[0].is_finite() && xy[1].is_finite() && angle.is_finite()) {
+            return Err(RobotError::InvalidCommand(format!(
+                "pick at {xy:?} angle {angle}"
+            )));
+        }
+        let r = self.world.pick(xy[0], xy[1], angle);
+        let mut tags = BTreeMap::new();
+        // The sim knows what really happened: recorded so label quality can be measured.
+        tags.insert("sim_outcome".into(), outcome_tag(r.outcome).into());
+        if let Some(o) = r.object {
+            tags.insert("sim_object".into(), o.to_string());
+        }
+        if let Some(d) = r.dragged {
+            tags.insert("sim_dragged".into(), d.to_string());
+        }
+        if r.lighting_changed {
+            tags.insert("sim_lighting_changed".into(), "pick".into());
+        }
+        Ok(PickFeedback {
+            holding: Some(self.world.holding().is_some()),
+            tags,
+        })
+    }
+
+    fn place(&mut self, xy: [f64; 2]) -> Result<(), RobotError> {
+        if !(xy[0].is_finite() && xy[1].is_finite()) {
+            return Err(RobotError::InvalidCommand(format!("place at {xy:?}")));
+        }
+        self.world.place(xy[0], xy[1]);
+        Ok(())
+    }
+
+    fn reset(&mut self) -> Result<(), RobotError> {
+        self.world.reset();
+        Ok(())
+    }
+
+    fn prepare(&mut self) -> Result<BTreeMap<String, String>, RobotError> {
+        self.world.maintain();
+        let bg = self.world.background();
+        let mut tags = BTreeMap::new();
+        tags.insert("robot".into(), "sim".into());
+        match crate::sim::background_info(bg) {
+            Some(info) => {
+                tags.insert("background".into(), info.name);
+                tags.insert("background_split".into(), info.split.to_string());
+            }
+            None => {
+                tags.insert("background".into(), format!("bg{bg:02}"));
+            }
+        }
+        Ok(tags)
+    }
+
+    fn park(&mut self) -> Result<(), RobotError> {
+        // Open the gripper over the arena centre if something is still held.
+        if self.world.holding().is_some() {
+            self.world.place(
+                self.calibration.arena_width / 2.0,
+                self.calibration.arena_height / 2.0,
+            );
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn sim_robot_calibration_matches_the_world() {
+        let mut r = SimRobot::new("sim-1", WorldConfig::default(), 3, 4).unwrap();
+        assert_eq!(r.calibration().num_cameras(), 4);
+        for cam in 0..4 {
+            let p = [123.0, 77.0];
+            let px = r.calibration().arena_to_pixel(cam, p).unwrap();
+            assert_eq!(px, r.world().arena_to_camera(cam, p));
+        }
+        let f = r.capture(2).unwrap();
+        assert_eq!((f.width, f.height), (430, 350));
+        assert!(r.capture(4).is_err());
+        assert!(SimRobot::new("x", WorldConfig::default(), 3, 5).is_err());
+        assert!(SimRobot::new("x", WorldConfig::default(), 3, 0).is_err());
+        let tags = r.prepare().unwrap();
+        assert!(tags["background"].starts_with("bg"));
+        assert!(r.pick([f64::NAN, 1.0], 0.0).is_err());
+        r.park().unwrap();
+    }
+}
