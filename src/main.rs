@@ -12,16 +12,22 @@ struct Cli {
 
 #[derive(Debug, Subcommand)]
 enum Command {
-    /// The simulated tabletop world: COCO benchmark sets, previews, pick statistics.
-    Sim(commonfate_worker::sim::cli::SimArgs),
-    /// Run a robot worker (sim or HTTP robot bridge): segment, pick, place, spool, upload.
-    Work(commonfate_worker::cli_work::WorkArgs),
     /// Run the server (interaction store, labeling, dataset API).
     Serve(commonfate_server::cli::ServeArgs),
     /// Export the self-labelled examples of a server data dir as a COCO directory.
     Export(commonfate_server::cli::ExportArgs),
     /// Benchmark ingest over HTTP on loopback (interactions/s, labeling ms per camera).
     BenchIngest(commonfate_server::bench::BenchIngestArgs),
+    /// Train the segmentation network on COCO directories and write a model directory.
+    Train(commonfate_model::train_cli::TrainArgs),
+    /// Benchmark training: robust set loss search, loader samples/s, seconds per step, peak RSS.
+    TrainBench(commonfate_model::train_bench::TrainBenchArgs),
+    /// Run a robot worker (sim or HTTP robot bridge): segment, pick, place, spool, upload.
+    Work(commonfate_worker::cli_work::WorkArgs),
+    /// The simulated tabletop: COCO benchmark sets, preview sheet, pick error-mode mix.
+    Sim(commonfate_worker::sim::cli::SimArgs),
+    /// Evaluate an exported model on a COCO directory: AP@0.3/0.5 and per-stage timings.
+    Eval(commonfate_model::eval_cli::EvalArgs),
 }
 
 fn main() -> anyhow::Result<()> {
@@ -34,10 +40,13 @@ fn main() -> anyhow::Result<()> {
         .init();
     let cli = Cli::parse();
     match cli.command {
-        Command::Sim(args) => commonfate_worker::sim::cli::run(args),
-        Command::Work(args) => commonfate_worker::cli_work::run(args),
         Command::Serve(args) => commonfate_server::cli::serve(args),
         Command::Export(args) => commonfate_server::cli::export(args),
         Command::BenchIngest(args) => commonfate_server::bench::run(args),
+        Command::Train(args) => commonfate_model::train_cli::run(args),
+        Command::TrainBench(args) => commonfate_model::train_bench::run(args),
+        Command::Work(args) => commonfate_worker::cli_work::run(args),
+        Command::Sim(args) => commonfate_worker::sim::cli::run(args),
+        Command::Eval(args) => commonfate_model::eval_cli::run(args),
     }
 }

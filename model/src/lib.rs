@@ -1,1 +1,16 @@
-//! commonfate learner: network, training, ONNX export, runtime, evaluation (filled in by the model issue).
+//! commonfate learner: the DeepMask-style network, its training with the robust set loss,
+//! ONNX export, the tract runtime with the proposal engine, and evaluation.
+
+pub mod config;
+pub mod data;
+pub mod error;
+pub mod eval;
+pub mod eval_cli;
+pub mod export;
+pub mod loss;
+pub mod net;
+pub mod proposals;
+pub mod runtime;
+pub mod train;
+pub mod train_bench;
+pub mod train_cli;

@@ -1,0 +1,309 @@
+//! Network configuration: every size of the DeepMask-style network is a value here, with the
+//! two documented presets (`fast`, the default sized for 2 CPU cores, and `paper`, the
+//! reference geometry of Pathak et al. 2018 / DeepMask). This struct is what `config.json` in a
+//! model directory holds, so the runtime can rebuild the geometry (window, stride, scales,
+//! mask size, object canonical size, normalisation) without knowing how it was trained.
+//!
+//! | preset  | window | k | trunk (stem, stages `channels×blocks`)                 | C   | score head      | mask head | M  | scales                  | object size | params |
+//! |---------|--------|---|--------------------------------------------------------|-----|-----------------|-----------|----|-------------------------|-------------|--------|
+//! | `fast`  | 96     | 6 | 3×3/2 conv 24, 32×1 /2, 48×1 /2, 96×2 /2 (no max-pool) | 64  | 6×6 conv 128 → 1 | FC 256 → 56² | 56 | 2^(0.25·i − 0.75), i=0..6 | 64 px       | ~1.8 M |
+//! | `paper` | 192    | 12| ResNet-18 to stride 16: 7×7/2 conv 64 + max-pool, 64×2, 128×2 /2, 256×2 /2 | 128 | 12×12 conv 512 → 1×1 1024 → 1 | FC 512 → 56² | 56 | 2^(0.25·i − 1.25), i=0..6 | 128 px | ~14 M |
+//!
+//! (`k` = window / 16 feature cells; parameter counts are printed by `commonfate train`.)
+
+use serde::{Deserialize, Serialize};
+
+use crate::error::ModelError;
+
+/// Total stride of the trunk: fixed by the model contract (score[i,j] is the window whose
+/// top-left feature cell is (i,j), i.e. image pixels `[16j, 16j + window)`).
+pub const STRIDE: usize = 16;
+
+/// One residual stage of the trunk: `blocks` basic blocks of `channels`, the first with
+/// `stride` (1 or 2).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct StageConfig {
+    /// Output channels of every block in the stage.
+    pub channels: usize,
+    /// Number of basic residual blocks (two 3×3 convs each).
+    pub blocks: usize,
+    /// Stride of the first block (1 or 2).
+    pub stride: usize,
+}
+
+/// The network and its geometry (the `config.json` of a model directory).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct NetConfig {
+    /// Preset name this config started from (informational).
+    pub preset: String,
+    /// Input window side in pixels (a multiple of 16); the score and mask heads see one window.
+    pub window: usize,
+    /// Total trunk stride; always [`STRIDE`].
+    pub stride: usize,
+    /// Channels of the stem convolution.
+    pub stem_channels: usize,
+    /// Kernel size of the stem convolution (odd; padding keeps "same" geometry).
+    pub stem_kernel: usize,
+    /// Stride of the stem convolution.
+    pub stem_stride: usize,
+    /// Whether a 3×3/2 max-pool follows the stem (ResNet style).
+    pub stem_pool: bool,
+    /// Residual stages after the stem.
+    pub stages: Vec<StageConfig>,
+    /// Channels C after the shared 1×1 reduction (the `features` output of `trunk.onnx`).
+    pub feature_channels: usize,
+    /// Score head widths: the first is the k×k "valid" conv over the window (≡ an FC over it),
+    /// the rest are 1×1 convs; a final 1×1 conv gives the logit.
+    pub score_hidden: Vec<usize>,
+    /// Width of the mask head's hidden FC (a low-rank linear layer, as in DeepMask).
+    pub mask_hidden: usize,
+    /// Side M of the mask output (M×M logits covering the whole window).
+    pub mask_size: usize,
+    /// Image scales at which the proposal engine scans (relative to the original image).
+    pub scales: Vec<f64>,
+    /// Canonical object size in window pixels: a positive window shows its object with
+    /// max(bbox width, height) ≈ this (times the scale jitter).
+    pub object_size: f64,
+    /// Per-channel mean subtracted from RGB in [0,1] (inside the ONNX graph).
+    pub mean: [f32; 3],
+    /// Per-channel standard deviation dividing RGB in [0,1] (inside the ONNX graph).
+    pub std: [f32; 3],
+    /// Training crops carry this many extra feature cells (16 px) of image context on every
+    /// side, so the trunk sees the same surroundings it sees when run over a whole image.
+    pub context: usize,
+}
+
+impl NetConfig {
+    /// The fast default, sized for a 2-core CPU (see the module table).
+    pub fn fast() -> Self {
+        Self {
+            preset: "fast".into(),
+            window: 96,
+            stride: STRIDE,
+            stem_channels: 24,
+            stem_kernel: 3,
+            stem_stride: 2,
+            stem_pool: false,
+            stages: vec![
+                StageConfig {
+                    channels: 32,
+                    blocks: 1,
+                    stride: 2,
+                },
+                StageConfig {
+                    channels: 48,
+                    blocks: 1,
+                    stride: 2,
+                },
+                StageConfig {
+                    channels: 96,
+                    blocks: 2,
+                    stride: 2,
+                },
+            ],
+            feature_channels: 64,
+            score_hidden: vec![128],
+            mask_hidden: 256,
+            mask_size: 56,
+            scales: (0..7).map(|i| 2f64.powf(0.25 * i as f64 - 0.75)).collect(),
+            object_size: 64.0,
+            mean: [0.485, 0.456, 0.406],
+            std: [0.229, 0.224, 0.225],
+            context: 1,
+        }
+    }
+
+    /// The reference geometry of the paper (ResNet-18 trunk to stride 16, 192 windows,
+    /// 7 scales 2^(0.25·i − 1.25), C = 128, mask FC 512, score FC 512 → 1024).
+    pub fn paper() -> Self {
+        Self {
+            preset: "paper".into(),
+            window: 192,
+            stride: STRIDE,
+            stem_channels: 64,
+            stem_kernel: 7,
+            stem_stride: 2,
+            stem_pool: true,
+            stages: vec![
+                StageConfig {
+                    channels: 64,
+                    blocks: 2,
+                    stride: 1,
+                },
+                StageConfig {
+                    channels: 128,
+                    blocks: 2,
+                    stride: 2,
+                },
+                StageConfig {
+                    channels: 256,
+                    blocks: 2,
+                    stride: 2,
+                },
+            ],
+            feature_channels: 128,
+            score_hidden: vec![512, 1024],
+            mask_hidden: 512,
+            mask_size: 56,
+            scales: (0..7).map(|i| 2f64.powf(0.25 * i as f64 - 1.25)).collect(),
+            object_size: 128.0,
+            mean: [0.485, 0.456, 0.406],
+            std: [0.229, 0.224, 0.225],
+            context: 1,
+        }
+    }
+
+    /// A tiny network for tests (window 32, k = 2, a few channels, 8×8 masks).
+    pub fn tiny() -> Self {
+        Self {
+            preset: "tiny".into(),
+            window: 32,
+            stride: STRIDE,
+            stem_channels: 4,
+            stem_kernel: 3,
+            stem_stride: 2,
+            stem_pool: true,
+            stages: vec![
+                StageConfig {
+                    channels: 6,
+                    blocks: 1,
+                    stride: 2,
+                },
+                StageConfig {
+                    channels: 8,
+                    blocks: 1,
+                    stride: 2,
+                },
+            ],
+            feature_channels: 8,
+            score_hidden: vec![12, 6],
+            mask_hidden: 16,
+            mask_size: 8,
+            scales: vec![1.0],
+            object_size: 20.0,
+            mean: [0.5, 0.5, 0.5],
+            std: [0.25, 0.25, 0.25],
+            context: 1,
+        }
+    }
+
+    /// A preset by name: `fast`, `paper` or `tiny`.
+    pub fn preset(name: &str) -> Result<Self, ModelError> {
+        match name {
+            "fast" => Ok(Self::fast()),
+            "paper" => Ok(Self::paper()),
+            "tiny" => Ok(Self::tiny()),
+            other => Err(ModelError::Config(format!(
+                "unknown preset {other:?} (expected fast, paper or tiny)"
+            ))),
+        }
+    }
+
+    /// Feature cells per window side: k = window / 16.
+    pub fn cells(&self) -> usize {
+        self.window / self.stride
+    }
+
+    /// Side in pixels of a training crop (window plus context on both sides).
+    pub fn crop(&self) -> usize {
+        self.window + 2 * self.context * self.stride
+    }
+
+    /// Checks the invariants the network and the model contract rely on.
+    pub fn validate(&self) -> Result<(), ModelError> {
+        let bad = |m: String| Err(ModelError::Config(m));
+        if self.stride != STRIDE {
+            return bad(format!("stride must be {STRIDE}, got {}", self.stride));
+        }
+        if self.window == 0 || !self.window.is_multiple_of(STRIDE) {
+            return bad(format!(
+                "window {} is not a positive multiple of 16",
+                self.window
+            ));
+        }
+        let pool = if self.stem_pool { 2 } else { 1 };
+        let total: usize =
+            self.stem_stride * pool * self.stages.iter().map(|s| s.stride).product::<usize>();
+        if total != STRIDE {
+            return bad(format!("trunk strides multiply to {total}, not 16"));
+        }
+        if self.stem_kernel.is_multiple_of(2) || self.stem_kernel == 0 {
+            return bad("stem_kernel must be odd".into());
+        }
+        if self
+            .stages
+            .iter()
+            .any(|s| s.blocks == 0 || s.channels == 0 || !(1..=2).contains(&s.stride))
+        {
+            return bad("every stage needs blocks ≥ 1, channels ≥ 1 and stride 1 or 2".into());
+        }
+        if self.stem_channels == 0
+            || self.feature_channels == 0
+            || self.mask_hidden == 0
+            || self.mask_size == 0
+            || self.score_hidden.is_empty()
+            || self.score_hidden.contains(&0)
+        {
+            return bad("channel and hidden sizes must be positive, score_hidden non-empty".into());
+        }
+        if self.scales.is_empty() || self.scales.iter().any(|s| !(s.is_finite() && *s > 0.0)) {
+            return bad("scales must be non-empty and positive".into());
+        }
+        if !(self.object_size.is_finite() && self.object_size > 0.0) {
+            return bad("object_size must be positive".into());
+        }
+        if self.std.iter().any(|s| !(s.is_finite() && *s > 0.0)) {
+            return bad("std must be positive".into());
+        }
+        Ok(())
+    }
+}
+
+impl Default for NetConfig {
+    fn default() -> Self {
+        Self::fast()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn presets_are_valid() {
+        for name in ["fast", "paper", "tiny"] {
+            let c = NetConfig::preset(name).unwrap();
+            c.validate().unwrap();
+            assert_eq!(c.preset, name);
+        }
+        assert!(NetConfig::preset("huge").is_err());
+    }
+
+    #[test]
+    fn paper_geometry_matches_the_paper() {
+        let c = NetConfig::paper();
+        assert_eq!(c.window, 192);
+        assert_eq!(c.cells(), 12);
+        assert_eq!(c.scales.len(), 7);
+        assert!((c.scales[0] - 2f64.powf(-1.25)).abs() < 1e-12);
+        assert!((c.scales[6] - 2f64.powf(0.25)).abs() < 1e-12);
+    }
+
+    #[test]
+    fn invalid_strides_are_rejected() {
+        let mut c = NetConfig::tiny();
+        c.stages[0].stride = 1;
+        assert!(c.validate().is_err());
+        let mut c = NetConfig::tiny();
+        c.window = 40;
+        assert!(c.validate().is_err());
+    }
+
+    #[test]
+    fn config_round_trips_through_json() {
+        let c = NetConfig::paper();
+        let s = serde_json::to_string(&c).unwrap();
+        let back: NetConfig = serde_json::from_str(&s).unwrap();
+        assert_eq!(back, c);
+    }
+}

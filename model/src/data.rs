@@ -1,0 +1,903 @@
+//! Training data: the [`Dataset`] abstraction (images with instance masks, in memory), its
+//! sources ([`DataSource`]: a COCO directory now, the interaction store later), the DeepMask
+//! window sampler with the augmentation of DESIGN.md §5, and a [`Loader`] that prepares batches
+//! on its own thread behind a bounded channel so the model step never waits on it.
+//!
+//! Geometry. A window is a square of `window` pixels in network space, placed in the image by
+//! its centre `(cx, cy)` (image pixels) and its scale `f` (network pixels per image pixel).
+//! A training crop adds `context` cells of 16 px on every side (see
+//! [`NetConfig::crop`]). Distances given "at 192" (shifts) are multiplied by `window / 192`.
+//! - Positive: centred on an object's box centre, `f` making max(box w, h) equal to
+//!   `object_size · 2^U(−j, j)` (j = 0.25), shifted by U(±pos_shift) per axis.
+//! - Hard negative: a positive moved by more than `neg_shift` in L1 (up to twice that), or
+//!   rescaled by `2^±U(wrong_scale)`; kept only if no object is near-positive for it.
+//! - Negative: a random window (scale from the set's object sizes, jittered by 2^±1) with no
+//!   object near-positive; object-free images contribute only these.
+//!
+//! "Near-positive" (rejected as a negative): the object's centre within `neg_shift` in L1 and
+//! its size within `2^wrong_scale.0` of the canonical size. The mask target of a positive is
+//! the object's mask sampled on an M×M grid over the central window.
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::mpsc::{Receiver, SyncSender, sync_channel};
+use std::thread::JoinHandle;
+
+use commonfate_proto::coco::CocoDataset;
+use commonfate_proto::mask::Mask;
+use image::RgbImage;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use crate::config::NetConfig;
+use crate::error::ModelError;
+
+/// One object instance: its mask cropped to its bounding box.
+#[derive(Debug, Clone)]
+pub struct Instance {
+    /// Left of the bounding box in image pixels.
+    pub x0: u32,
+    /// Top of the bounding box in image pixels.
+    pub y0: u32,
+    /// The mask inside the box (`mask.width()` × `mask.height()` = box size).
+    pub mask: Mask,
+}
+
+impl Instance {
+    /// An instance from a full-image mask; `None` when the mask is empty.
+    pub fn from_mask(mask: &Mask) -> Option<Self> {
+        let [x0, y0, x1, y1] = mask.bounds()?;
+        let (w, h) = (x1 - x0, y1 - y0);
+        Some(Self {
+            x0,
+            y0,
+            mask: mask.crop(i64::from(x0), i64::from(y0), w, h),
+        })
+    }
+
+    /// Box centre in image pixels.
+    pub fn centre(&self) -> [f64; 2] {
+        [
+            f64::from(self.x0) + f64::from(self.mask.width()) / 2.0,
+            f64::from(self.y0) + f64::from(self.mask.height()) / 2.0,
+        ]
+    }
+
+    /// max(box width, box height) in image pixels.
+    pub fn size(&self) -> f64 {
+        f64::from(self.mask.width().max(self.mask.height()))
+    }
+
+    /// Whether image pixel (x, y) belongs to the object.
+    pub fn contains(&self, x: i64, y: i64) -> bool {
+        let (lx, ly) = (x - i64::from(self.x0), y - i64::from(self.y0));
+        lx >= 0
+            && ly >= 0
+            && lx < i64::from(self.mask.width())
+            && ly < i64::from(self.mask.height())
+            && self.mask.get(lx as u32, ly as u32)
+    }
+}
+
+/// One training image with its object instances.
+#[derive(Debug, Clone)]
+pub struct TrainImage {
+    /// A name for logs (file name or id).
+    pub name: String,
+    /// The RGB image.
+    pub rgb: RgbImage,
+    /// The objects (may be empty: such images give negatives only).
+    pub objects: Vec<Instance>,
+    /// Per-channel mean in [0,1]: the fill for crop pixels outside the image.
+    pub mean: [f32; 3],
+}
+
+impl TrainImage {
+    /// Builds an image record from full-image masks (empty masks are skipped).
+    pub fn new(name: impl Into<String>, rgb: RgbImage, masks: &[Mask]) -> Self {
+        let mut sum = [0f64; 3];
+        for p in rgb.pixels() {
+            for (s, v) in sum.iter_mut().zip(p.0) {
+                *s += f64::from(v);
+            }
+        }
+        let n = (f64::from(rgb.width()) * f64::from(rgb.height())).max(1.0) * 255.0;
+        Self {
+            name: name.into(),
+            objects: masks.iter().filter_map(Instance::from_mask).collect(),
+            mean: [
+                (sum[0] / n) as f32,
+                (sum[1] / n) as f32,
+                (sum[2] / n) as f32,
+            ],
+            rgb,
+        }
+    }
+}
+
+/// What a model was trained on (`data.json` of a model directory, together with the counts
+/// of what training drew from it).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct DataInfo {
+    /// Where the data came from.
+    pub sources: Vec<SourceInfo>,
+    /// Images in the set.
+    pub images: usize,
+    /// Object instances in the set.
+    pub objects: usize,
+}
+
+/// One data source of a [`DataInfo`].
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "lowercase")]
+pub enum SourceInfo {
+    /// A COCO directory.
+    Coco {
+        /// The directory.
+        path: PathBuf,
+        /// Images read from it.
+        images: usize,
+        /// Annotations read from it.
+        annotations: usize,
+    },
+    /// Images given in memory (tests, or the interaction store through its own loader).
+    Memory {
+        /// A description.
+        name: String,
+        /// Images.
+        images: usize,
+    },
+}
+
+/// A set of training images in memory, read by the sampler.
+pub trait Dataset: Send + Sync {
+    /// Number of images.
+    fn len(&self) -> usize;
+    /// Whether there is no image.
+    fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+    /// Image `i` (`i < len()`).
+    fn image(&self, i: usize) -> &TrainImage;
+    /// Where the images came from.
+    fn info(&self) -> DataInfo;
+}
+
+/// Where training images come from.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "lowercase")]
+pub enum DataSource {
+    /// A COCO instances directory: `DIR/annotations.json` + `DIR/images/` (the sim's output).
+    Coco {
+        /// The directory.
+        dir: PathBuf,
+    },
+}
+
+impl DataSource {
+    /// Reads the source into memory.
+    pub fn load(&self) -> Result<TrainSet, ModelError> {
+        match self {
+            DataSource::Coco { dir } => TrainSet::from_coco(dir),
+        }
+    }
+}
+
+/// The in-memory [`Dataset`].
+#[derive(Debug, Clone)]
+pub struct TrainSet {
+    images: Vec<TrainImage>,
+    sources: Vec<SourceInfo>,
+}
+
+impl TrainSet {
+    /// A set from images already in memory.
+    pub fn from_images(name: impl Into<String>, images: Vec<TrainImage>) -> Self {
+        let sources = vec![SourceInfo::Memory {
+            name: name.into(),
+            images: images.len(),
+        }];
+        Self { images, sources }
+    }
+
+    /// Reads a COCO directory (every image with its annotations; crowd annotations skipped).
+    pub fn from_coco(dir: &Path) -> Result<Self, ModelError> {
+        let data_err = |message: String| ModelError::Data {
+            path: dir.to_path_buf(),
+            message,
+        };
+        let ds = CocoDataset::load(dir).map_err(|e| data_err(e.to_string()))?;
+        let by_image = ds.annotations_by_image();
+        let mut images = Vec::with_capacity(ds.images.len());
+        let mut annotations = 0;
+        for im in &ds.images {
+            let path = CocoDataset::image_path(dir, im);
+            let rgb = image::open(&path)
+                .map_err(|e| data_err(format!("{}: {e}", path.display())))?
+                .to_rgb8();
+            if rgb.width() != im.width || rgb.height() != im.height {
+                return Err(data_err(format!(
+                    "{}: image is {}x{}, annotations say {}x{}",
+                    path.display(),
+                    rgb.width(),
+                    rgb.height(),
+                    im.width,
+                    im.height
+                )));
+            }
+            let mut masks = Vec::new();
+            for ann in by_image.get(&im.id).into_iter().flatten() {
+                if ann.iscrowd != 0 {
+                    continue;
+                }
+                masks.push(ann.mask().map_err(|e| data_err(e.to_string()))?);
+                annotations += 1;
+            }
+            images.push(TrainImage::new(im.file_name.clone(), rgb, &masks));
+        }
+        if images.is_empty() {
+            return Err(data_err("no images".into()));
+        }
+        let sources = vec![SourceInfo::Coco {
+            path: dir.to_path_buf(),
+            images: images.len(),
+            annotations,
+        }];
+        Ok(Self { images, sources })
+    }
+
+    /// Concatenates two sets.
+    pub fn merge(mut self, other: TrainSet) -> Self {
+        self.images.extend(other.images);
+        self.sources.extend(other.sources);
+        self
+    }
+}
+
+impl Dataset for TrainSet {
+    fn len(&self) -> usize {
+        self.images.len()
+    }
+
+    fn image(&self, i: usize) -> &TrainImage {
+        &self.images[i]
+    }
+
+    fn info(&self) -> DataInfo {
+        DataInfo {
+            sources: self.sources.clone(),
+            images: self.images.len(),
+            objects: self.images.iter().map(|i| i.objects.len()).sum(),
+        }
+    }
+}
+
+/// Sampling and augmentation parameters (DESIGN.md §5).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SamplingConfig {
+    /// Positive scale jitter: log2 of the size factor is U(−j, j) (paper 0.25).
+    pub scale_jitter: f64,
+    /// Positive shift per axis U(±s) in pixels at window 192 (DeepMask ±16).
+    pub pos_shift: f64,
+    /// Hard negative L1 shift lower bound in pixels at window 192 (paper 64).
+    pub neg_shift: f64,
+    /// Wrong-scale hard negatives: log2 size factor magnitude in this range (ref 0.5..1).
+    pub wrong_scale: (f64, f64),
+    /// Fraction of positives in a score batch.
+    pub pos_fraction: f64,
+    /// Fraction of the negatives that are hard negatives (the rest are random windows).
+    pub hard_fraction: f64,
+    /// Random horizontal flips.
+    pub flip: bool,
+    /// Brightness jitter: pixel values are scaled by U(1 − b, 1 + b).
+    pub brightness: f32,
+}
+
+impl Default for SamplingConfig {
+    fn default() -> Self {
+        Self {
+            scale_jitter: 0.25,
+            pos_shift: 16.0,
+            neg_shift: 64.0,
+            wrong_scale: (0.5, 1.0),
+            pos_fraction: 0.5,
+            hard_fraction: 0.5,
+            flip: true,
+            brightness: 0.1,
+        }
+    }
+}
+
+/// Which loss a batch is for (they alternate 50/50).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub enum BatchKind {
+    /// Positives and negatives with 0/1 labels for the score head.
+    Score,
+    /// Positives only, with their mask targets, for the mask head.
+    Mask,
+}
+
+/// One prepared batch.
+#[derive(Debug, Clone)]
+pub struct Batch {
+    /// What the batch trains.
+    pub kind: BatchKind,
+    /// Number of samples.
+    pub size: usize,
+    /// Crop side in pixels.
+    pub crop: usize,
+    /// Crops `[size, 3, crop, crop]`, RGB in [0,1], row-major.
+    pub images: Vec<f32>,
+    /// Score labels `[size]` (1 positive, 0 negative); all 1 for mask batches.
+    pub labels: Vec<f32>,
+    /// Mask targets `[size, M, M]` 0/1 (empty for score batches).
+    pub masks: Vec<u8>,
+}
+
+/// A window placement: centre in image pixels and scale (network px per image px).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Window {
+    /// Centre x in image pixels.
+    pub cx: f64,
+    /// Centre y in image pixels.
+    pub cy: f64,
+    /// Network pixels per image pixel.
+    pub f: f64,
+}
+
+/// Draws training windows from a [`Dataset`].
+pub struct Sampler {
+    data: Arc<dyn Dataset>,
+    net: NetConfig,
+    cfg: SamplingConfig,
+    rng: ChaCha8Rng,
+    /// Images with at least one object.
+    with_objects: Vec<usize>,
+    /// Object sizes over the set, for random negative scales.
+    sizes: Vec<f64>,
+}
+
+impl std::fmt::Debug for Sampler {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Sampler")
+            .field("images", &self.data.len())
+            .finish_non_exhaustive()
+    }
+}
+
+impl Sampler {
+    /// A sampler over `data`; fails when the set has no object at all.
+    pub fn new(
+        data: Arc<dyn Dataset>,
+        net: &NetConfig,
+        cfg: &SamplingConfig,
+        seed: u64,
+    ) -> Result<Self, ModelError> {
+        let with_objects: Vec<usize> = (0..data.len())
+            .filter(|&i| !data.image(i).objects.is_empty())
+            .collect();
+        let sizes: Vec<f64> = with_objects
+            .iter()
+            .flat_map(|&i| data.image(i).objects.iter().map(Instance::size))
+            .collect();
+        if with_objects.is_empty() {
+            let path = match data.info().sources.first() {
+                Some(SourceInfo::Coco { path, .. }) => path.clone(),
+                _ => PathBuf::from("<memory>"),
+            };
+            return Err(ModelError::Data {
+                path,
+                message: "no object instance to train on".into(),
+            });
+        }
+        Ok(Self {
+            data,
+            net: net.clone(),
+            cfg: cfg.clone(),
+            rng: ChaCha8Rng::seed_from_u64(seed),
+            with_objects,
+            sizes,
+        })
+    }
+
+    fn unit(&self) -> f64 {
+        self.net.window as f64 / 192.0
+    }
+
+    /// A positive window for object `o` of image `img`.
+    pub fn positive(&mut self, img: usize, o: usize) -> Window {
+        let obj = &self.data.image(img).objects[o];
+        let [ox, oy] = obj.centre();
+        let j = self.cfg.scale_jitter;
+        let f =
+            self.net.object_size * 2f64.powf(self.rng.random_range(-j..=j)) / obj.size().max(1.0);
+        let s = self.cfg.pos_shift * self.unit();
+        let (dx, dy) = (self.rng.random_range(-s..=s), self.rng.random_range(-s..=s));
+        Window {
+            cx: ox + dx / f,
+            cy: oy + dy / f,
+            f,
+        }
+    }
+
+    /// Whether object `obj` is near-positive for window `w` (so `w` must not be a negative).
+    fn near_positive(&self, obj: &Instance, w: &Window) -> bool {
+        let [ox, oy] = obj.centre();
+        let l1 = ((ox - w.cx).abs() + (oy - w.cy).abs()) * w.f;
+        let ratio = (obj.size() * w.f / self.net.object_size).log2().abs();
+        l1 <= self.cfg.neg_shift * self.unit() && ratio < self.cfg.wrong_scale.0
+    }
+
+    fn clear_negative(&self, img: usize, w: &Window) -> bool {
+        self.data
+            .image(img)
+            .objects
+            .iter()
+            .all(|o| !self.near_positive(o, w))
+    }
+
+    /// A hard negative near object `o` of image `img`, if one was found in a few tries.
+    pub fn hard_negative(&mut self, img: usize, o: usize) -> Option<Window> {
+        for _ in 0..10 {
+            let mut w = self.positive(img, o);
+            if self.rng.random_bool(0.5) {
+                let min = self.cfg.neg_shift * self.unit();
+                let l1 = self.rng.random_range(min * 1.01..=min * 2.0) / w.f;
+                let t = self.rng.random_range(0.0..=1.0);
+                let sx = if self.rng.random_bool(0.5) { 1.0 } else { -1.0 };
+                let sy = if self.rng.random_bool(0.5) { 1.0 } else { -1.0 };
+                w.cx += sx * t * l1;
+                w.cy += sy * (1.0 - t) * l1;
+            } else {
+                let (a, b) = self.cfg.wrong_scale;
+                let e = self.rng.random_range(a..=b);
+                w.f *= 2f64.powf(if self.rng.random_bool(0.5) { e } else { -e });
+            }
+            if self.clear_negative(img, &w) {
+                return Some(w);
+            }
+        }
+        None
+    }
+
+    /// A random window of image `img` with no near-positive object, if found in a few tries.
+    pub fn random_negative(&mut self, img: usize) -> Option<Window> {
+        let (iw, ih) = {
+            let im = &self.data.image(img).rgb;
+            (f64::from(im.width()), f64::from(im.height()))
+        };
+        for _ in 0..20 {
+            let size = self.sizes[self.rng.random_range(0..self.sizes.len())];
+            let f =
+                self.net.object_size * 2f64.powf(self.rng.random_range(-1.0..=1.0)) / size.max(1.0);
+            let w = Window {
+                cx: self.rng.random_range(0.0..iw),
+                cy: self.rng.random_range(0.0..ih),
+                f,
+            };
+            if self.clear_negative(img, &w) {
+                return Some(w);
+            }
+        }
+        None
+    }
+
+    fn random_object(&mut self) -> (usize, usize) {
+        let img = self.with_objects[self.rng.random_range(0..self.with_objects.len())];
+        let o = self.rng.random_range(0..self.data.image(img).objects.len());
+        (img, o)
+    }
+
+    /// Draws one batch of `size` samples of `kind`.
+    pub fn batch(&mut self, kind: BatchKind, size: usize) -> Batch {
+        let crop = self.net.crop();
+        let m = self.net.mask_size;
+        let mut out = Batch {
+            kind,
+            size,
+            crop,
+            images: Vec::with_capacity(size * 3 * crop * crop),
+            labels: Vec::with_capacity(size),
+            masks: Vec::with_capacity(if kind == BatchKind::Mask {
+                size * m * m
+            } else {
+                0
+            }),
+        };
+        for n in 0..size {
+            let positive =
+                kind == BatchKind::Mask || (n as f64) < self.cfg.pos_fraction * size as f64;
+            let (img, w, obj) = if positive {
+                let (img, o) = self.random_object();
+                (img, self.positive(img, o), Some(o))
+            } else {
+                self.negative()
+            };
+            let flip = self.cfg.flip && self.rng.random_bool(0.5);
+            let gain = 1.0
+                + self
+                    .rng
+                    .random_range(-self.cfg.brightness..=self.cfg.brightness);
+            render_crop(
+                self.data.image(img),
+                &w,
+                &self.net,
+                flip,
+                gain,
+                &mut out.images,
+            );
+            out.labels.push(if positive { 1.0 } else { 0.0 });
+            if kind == BatchKind::Mask {
+                let obj = obj.expect("mask batches hold positives only; this is a bug");
+                render_mask(
+                    &self.data.image(img).objects[obj],
+                    &w,
+                    &self.net,
+                    flip,
+                    &mut out.masks,
+                );
+            }
+        }
+        out
+    }
+
+    fn negative(&mut self) -> (usize, Window, Option<usize>) {
+        for _ in 0..200 {
+            if self.rng.random_bool(self.cfg.hard_fraction) {
+                let (img, o) = self.random_object();
+                if let Some(w) = self.hard_negative(img, o) {
+                    return (img, w, None);
+                }
+            } else {
+                let img = self.rng.random_range(0..self.data.len());
+                if let Some(w) = self.random_negative(img) {
+                    return (img, w, None);
+                }
+            }
+        }
+        // Crowded set: zoom out until every object of a random image is far below the
+        // canonical size (a wrong-scale negative by construction).
+        let img = self.rng.random_range(0..self.data.len());
+        let im = self.data.image(img);
+        let largest = im.objects.iter().map(Instance::size).fold(1.0, f64::max);
+        let w = Window {
+            cx: f64::from(im.rgb.width()) / 2.0,
+            cy: f64::from(im.rgb.height()) / 2.0,
+            f: self.net.object_size / (largest * 2f64.powf(self.cfg.wrong_scale.0 + 1.0)),
+        };
+        (img, w, None)
+    }
+}
+
+/// Appends the `[3, crop, crop]` planes of window `w` (with context) to `out`: bilinear
+/// samples of the image, the image mean outside it, mirrored when `flip`, scaled by `gain`.
+pub fn render_crop(
+    img: &TrainImage,
+    w: &Window,
+    net: &NetConfig,
+    flip: bool,
+    gain: f32,
+    out: &mut Vec<f32>,
+) {
+    let crop = net.crop();
+    let half = crop as f64 / 2.0;
+    let (iw, ih) = (img.rgb.width() as i64, img.rgb.height() as i64);
+    let raw = img.rgb.as_raw();
+    let start = out.len();
+    out.resize(start + 3 * crop * crop, 0.0);
+    let plane = crop * crop;
+    let fetch = |x: i64, y: i64, c: usize| -> f32 {
+        if x < 0 || y < 0 || x >= iw || y >= ih {
+            img.mean[c]
+        } else {
+            f32::from(raw[((y * iw + x) * 3) as usize + c]) / 255.0
+        }
+    };
+    for v in 0..crop {
+        let y = w.cy + (v as f64 + 0.5 - half) / w.f - 0.5;
+        let y0 = y.floor();
+        let fy = (y - y0) as f32;
+        let y0 = y0 as i64;
+        for u in 0..crop {
+            let x = w.cx + (u as f64 + 0.5 - half) / w.f - 0.5;
+            let x0 = x.floor();
+            let fx = (x - x0) as f32;
+            let x0 = x0 as i64;
+            let col = if flip { crop - 1 - u } else { u };
+            for c in 0..3 {
+                let top = fetch(x0, y0, c) * (1.0 - fx) + fetch(x0 + 1, y0, c) * fx;
+                let bot = fetch(x0, y0 + 1, c) * (1.0 - fx) + fetch(x0 + 1, y0 + 1, c) * fx;
+                let val = (top * (1.0 - fy) + bot * fy) * gain;
+                out[start + c * plane + v * crop + col] = val.clamp(0.0, 1.0);
+            }
+        }
+    }
+}
+
+/// Appends the M×M mask target of `obj` over the central window of `w` to `out` (nearest
+/// sample at each cell centre, mirrored when `flip`).
+pub fn render_mask(obj: &Instance, w: &Window, net: &NetConfig, flip: bool, out: &mut Vec<u8>) {
+    let m = net.mask_size;
+    let win = net.window as f64;
+    let start = out.len();
+    out.resize(start + m * m, 0);
+    for p in 0..m {
+        let wy = (p as f64 + 0.5) * win / m as f64 - win / 2.0;
+        let y = (w.cy + wy / w.f).floor() as i64;
+        for q in 0..m {
+            let wx = (q as f64 + 0.5) * win / m as f64 - win / 2.0;
+            let x = (w.cx + wx / w.f).floor() as i64;
+            let col = if flip { m - 1 - q } else { q };
+            out[start + p * m + col] = u8::from(obj.contains(x, y));
+        }
+    }
+}
+
+/// Prepares batches on a background thread; score and mask batches alternate, starting with
+/// a score batch. Dropping the loader stops the thread.
+pub struct Loader {
+    rx: Option<Receiver<Batch>>,
+    handle: Option<JoinHandle<()>>,
+}
+
+impl std::fmt::Debug for Loader {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Loader").finish_non_exhaustive()
+    }
+}
+
+impl Loader {
+    /// Starts the loader thread with a queue of `queue` prepared batches.
+    pub fn spawn(mut sampler: Sampler, batch: usize, queue: usize) -> Self {
+        let (tx, rx): (SyncSender<Batch>, Receiver<Batch>) = sync_channel(queue.max(1));
+        let handle = std::thread::Builder::new()
+            .name("commonfate-loader".into())
+            .spawn(move || {
+                for i in 0u64.. {
+                    let kind = if i % 2 == 0 {
+                        BatchKind::Score
+                    } else {
+                        BatchKind::Mask
+                    };
+                    if tx.send(sampler.batch(kind, batch)).is_err() {
+                        break;
+                    }
+                }
+            })
+            .expect("spawning the loader thread failed; the OS is out of threads");
+        Self {
+            rx: Some(rx),
+            handle: Some(handle),
+        }
+    }
+
+    /// The next batch (blocks until it is ready).
+    pub fn next_batch(&self) -> Batch {
+        self.rx
+            .as_ref()
+            .and_then(|rx| rx.recv().ok())
+            .expect("the loader thread ended early; this is a bug")
+    }
+}
+
+impl Drop for Loader {
+    fn drop(&mut self) {
+        // Closing the receiver makes the thread's next send fail, ending its loop.
+        self.rx.take();
+        if let Some(h) = self.handle.take() {
+            let _ = h.join();
+        }
+    }
+}
+
+/// Synthetic COCO sets for tests and benchmarks: coloured rectangles and discs on noise.
+pub mod synthetic {
+    use super::*;
+    use commonfate_proto::coco::{CocoAnnotation, CocoImage};
+    use image::Rgb;
+
+    /// An image with `objects` coloured shapes on a noisy background, and their masks.
+    pub fn image(
+        width: u32,
+        height: u32,
+        objects: usize,
+        rng: &mut impl Rng,
+    ) -> (RgbImage, Vec<Mask>) {
+        let mut img = RgbImage::from_fn(width, height, |_, _| {
+            let n = rng.random_range(90u8..130);
+            Rgb([n, n.saturating_add(5), n])
+        });
+        let mut masks: Vec<Mask> = Vec::new();
+        let mut taken = Mask::new(width, height);
+        let min_side = (width.min(height) / 6).max(4);
+        let max_side = (width.min(height) / 3).max(min_side + 1);
+        for _ in 0..objects {
+            for _try in 0..20 {
+                let w = rng.random_range(min_side..=max_side);
+                let h = rng.random_range(min_side..=max_side);
+                if w >= width || h >= height {
+                    break;
+                }
+                let x = rng.random_range(0..width - w);
+                let y = rng.random_range(0..height - h);
+                let disc = rng.random_bool(0.5);
+                let m = Mask::from_fn(width, height, |px, py| {
+                    if px < x || py < y || px >= x + w || py >= y + h {
+                        return false;
+                    }
+                    if !disc {
+                        return true;
+                    }
+                    let (dx, dy) = (
+                        (f64::from(px - x) + 0.5) / f64::from(w) - 0.5,
+                        (f64::from(py - y) + 0.5) / f64::from(h) - 0.5,
+                    );
+                    dx * dx + dy * dy <= 0.25
+                });
+                if m.intersection(&taken) > 0 {
+                    continue;
+                }
+                let colour = Rgb([
+                    rng.random_range(150..=255),
+                    rng.random_range(0..=100),
+                    rng.random_range(0..=255),
+                ]);
+                for py in 0..height {
+                    for px in 0..width {
+                        if m.get(px, py) {
+                            img.put_pixel(px, py, colour);
+                        }
+                    }
+                }
+                taken = taken
+                    .or(&m)
+                    .expect("masks of one image share its size; this is a bug");
+                masks.push(m);
+                break;
+            }
+        }
+        (img, masks)
+    }
+
+    /// Writes a COCO directory of `images` synthetic images to `dir`.
+    pub fn write_coco(
+        dir: &Path,
+        images: usize,
+        width: u32,
+        height: u32,
+        seed: u64,
+    ) -> Result<(), ModelError> {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let mut ds = CocoDataset::new();
+        std::fs::create_dir_all(dir.join("images")).map_err(|e| ModelError::io(dir, e))?;
+        let mut ann_id = 1;
+        for i in 0..images {
+            let (img, masks) = image(width, height, rng.random_range(1..=3), &mut rng);
+            let file_name = format!("{i:05}.png");
+            let path = dir.join("images").join(&file_name);
+            img.save(&path).map_err(|e| ModelError::Data {
+                path: path.clone(),
+                message: e.to_string(),
+            })?;
+            let id = i as u64 + 1;
+            ds.images.push(CocoImage {
+                id,
+                file_name,
+                width,
+                height,
+                background: None,
+                object_ids: None,
+                camera: None,
+                split: None,
+            });
+            for m in &masks {
+                ds.annotations
+                    .push(CocoAnnotation::from_mask(ann_id, id, m));
+                ann_id += 1;
+            }
+        }
+        ds.save(dir).map_err(|e| ModelError::Data {
+            path: dir.to_path_buf(),
+            message: e.to_string(),
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn tiny_set() -> Arc<dyn Dataset> {
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let images = (0..4)
+            .map(|i| {
+                let (img, masks) = synthetic::image(96, 80, 2, &mut rng);
+                TrainImage::new(format!("{i}"), img, &masks)
+            })
+            .collect();
+        Arc::new(TrainSet::from_images("tiny", images))
+    }
+
+    #[test]
+    fn batches_have_the_promised_shapes_and_labels() {
+        let net = NetConfig::tiny();
+        let mut s = Sampler::new(tiny_set(), &net, &SamplingConfig::default(), 1).unwrap();
+        let b = s.batch(BatchKind::Score, 8);
+        assert_eq!(b.images.len(), 8 * 3 * net.crop() * net.crop());
+        assert_eq!(b.labels.iter().filter(|&&l| l == 1.0).count(), 4);
+        assert!(b.images.iter().all(|v| (0.0..=1.0).contains(v)));
+        let b = s.batch(BatchKind::Mask, 5);
+        assert_eq!(b.masks.len(), 5 * net.mask_size * net.mask_size);
+        // Positives are centred on their object: the target's centre cell is (almost always)
+        // foreground and the mask is not the whole window.
+        let m = net.mask_size;
+        for t in b.masks.chunks(m * m) {
+            let area: usize = t.iter().map(|&v| usize::from(v)).sum();
+            assert!(area > 0 && area < m * m, "area {area}");
+        }
+    }
+
+    #[test]
+    fn negatives_are_far_from_every_object() {
+        let net = NetConfig::tiny();
+        let mut s = Sampler::new(tiny_set(), &net, &SamplingConfig::default(), 2).unwrap();
+        for _ in 0..50 {
+            let (img, w, _) = s.negative();
+            assert!(s.clear_negative(img, &w));
+        }
+        // And a positive for an object is near-positive for it.
+        let w = s.positive(0, 0);
+        assert!(s.near_positive(&s.data.image(0).objects[0], &w));
+    }
+
+    #[test]
+    fn identity_window_reproduces_the_image() {
+        let net = NetConfig::tiny();
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        let (rgb, masks) = synthetic::image(net.crop() as u32, net.crop() as u32, 1, &mut rng);
+        let img = TrainImage::new("x", rgb.clone(), &masks);
+        let half = net.crop() as f64 / 2.0;
+        let w = Window {
+            cx: half,
+            cy: half,
+            f: 1.0,
+        };
+        let mut out = Vec::new();
+        render_crop(&img, &w, &net, false, 1.0, &mut out);
+        let plane = net.crop() * net.crop();
+        for (i, p) in rgb.pixels().enumerate() {
+            assert!((out[i] - f32::from(p.0[0]) / 255.0).abs() < 1e-6);
+            assert!((out[2 * plane + i] - f32::from(p.0[2]) / 255.0).abs() < 1e-6);
+        }
+    }
+
+    #[test]
+    fn loader_alternates_and_stops() {
+        let net = NetConfig::tiny();
+        let s = Sampler::new(tiny_set(), &net, &SamplingConfig::default(), 4).unwrap();
+        let loader = Loader::spawn(s, 4, 2);
+        assert_eq!(loader.next_batch().kind, BatchKind::Score);
+        assert_eq!(loader.next_batch().kind, BatchKind::Mask);
+        assert_eq!(loader.next_batch().kind, BatchKind::Score);
+        drop(loader);
+    }
+
+    #[test]
+    fn coco_directory_round_trip() {
+        let dir = tempfile::tempdir().unwrap();
+        synthetic::write_coco(dir.path(), 3, 64, 48, 9).unwrap();
+        let set = DataSource::Coco {
+            dir: dir.path().to_path_buf(),
+        }
+        .load()
+        .unwrap();
+        assert_eq!(set.len(), 3);
+        let info = set.info();
+        assert!(info.objects >= 3);
+        assert!(matches!(
+            info.sources[0],
+            SourceInfo::Coco { images: 3, .. }
+        ));
+    }
+}

@@ -1,0 +1,205 @@
+//! `commonfate train`: trains the network on a COCO directory and writes a model directory
+//! (weights, config, log, data manifest, ONNX), with a progress bar.
+
+use std::path::PathBuf;
+use std::sync::Arc;
+
+use anyhow::Context;
+use clap::{Args, ValueEnum};
+use indicatif::{ProgressBar, ProgressStyle};
+
+use crate::config::NetConfig;
+use crate::data::{DataSource, Dataset};
+use crate::loss::{MaskLoss, RslParams};
+use crate::train::{OptimizerKind, RunOptions, TrainConfig, train};
+
+/// Mask loss choice on the command line.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum LossArg {
+    /// Cross-entropy against the given mask.
+    Ce,
+    /// Robust set loss.
+    Rsl,
+}
+
+/// Optimizer choice on the command line.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum OptimizerArg {
+    /// SGD with momentum.
+    Sgd,
+    /// AdamW.
+    Adamw,
+}
+
+/// Train the segmentation network on a COCO directory.
+#[derive(Debug, Clone, Args)]
+pub struct TrainArgs {
+    /// COCO directory (annotations.json + images/); repeat to train on several.
+    #[arg(long, env = "COMMONFATE_TRAIN_COCO", required = true)]
+    pub coco: Vec<PathBuf>,
+    /// Model directory to write.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Replace --out if it exists.
+    #[arg(long)]
+    pub force: bool,
+    /// Mask loss.
+    #[arg(long, value_enum, default_value = "ce")]
+    pub loss: LossArg,
+    /// Optimizer steps (score and mask batches alternate).
+    #[arg(long, default_value_t = 2000)]
+    pub steps: usize,
+    /// Network preset: fast (2-core default), paper, or tiny (tests).
+    #[arg(long, default_value = "fast")]
+    pub preset: String,
+    /// Fine-tune from this model directory (its config.json replaces --preset).
+    #[arg(long)]
+    pub init: Option<PathBuf>,
+    /// Seed of initialisation and sampling.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Robust set loss: required IoU b with the given mask.
+    #[arg(long, default_value_t = 0.75)]
+    pub rsl_iou: f64,
+    /// Robust set loss: bias step.
+    #[arg(long, default_value_t = 0.1)]
+    pub rsl_step: f32,
+    /// Robust set loss: maximum rounds.
+    #[arg(long, default_value_t = 25)]
+    pub rsl_rounds: usize,
+    /// Batch size.
+    #[arg(long, default_value_t = 32)]
+    pub batch: usize,
+    /// Peak learning rate (default: 0.02 for sgd, 0.001 for adamw).
+    #[arg(long)]
+    pub lr: Option<f64>,
+    /// Optimizer.
+    #[arg(long, value_enum, default_value = "sgd")]
+    pub optimizer: OptimizerArg,
+    /// Linear learning-rate warm-up steps.
+    #[arg(long, default_value_t = 50)]
+    pub warmup: usize,
+    /// Weight decay.
+    #[arg(long, default_value_t = 5e-4)]
+    pub weight_decay: f64,
+    /// Override the network window size (pixels, a multiple of 16).
+    #[arg(long)]
+    pub window: Option<usize>,
+}
+
+impl TrainArgs {
+    /// The training configuration these arguments describe.
+    pub fn train_config(&self) -> TrainConfig {
+        let loss = match self.loss {
+            LossArg::Ce => MaskLoss::Ce,
+            LossArg::Rsl => MaskLoss::Rsl(RslParams {
+                iou: self.rsl_iou,
+                step: self.rsl_step,
+                rounds: self.rsl_rounds,
+            }),
+        };
+        let optimizer = match self.optimizer {
+            OptimizerArg::Sgd => OptimizerKind::Sgd,
+            OptimizerArg::Adamw => OptimizerKind::Adamw,
+        };
+        let lr = self.lr.unwrap_or(match optimizer {
+            OptimizerKind::Sgd => 0.02,
+            OptimizerKind::Adamw => 1e-3,
+        });
+        TrainConfig {
+            steps: self.steps,
+            batch: self.batch,
+            lr,
+            warmup: self.warmup,
+            optimizer,
+            weight_decay: self.weight_decay,
+            loss,
+            seed: self.seed,
+            ..TrainConfig::default()
+        }
+    }
+
+    /// The network configuration these arguments describe.
+    pub fn net_config(&self) -> anyhow::Result<NetConfig> {
+        let mut cfg = NetConfig::preset(&self.preset)?;
+        if let Some(w) = self.window {
+            cfg.window = w;
+            cfg.object_size = (w as f64 * 2.0 / 3.0).round();
+        }
+        cfg.validate()?;
+        Ok(cfg)
+    }
+}
+
+/// Runs `commonfate train`.
+pub fn run(args: TrainArgs) -> anyhow::Result<()> {
+    let net_cfg = args.net_config()?;
+    let cfg = args.train_config();
+    let mut set = None;
+    for dir in &args.coco {
+        let s = DataSource::Coco { dir: dir.clone() }
+            .load()
+            .with_context(|| format!("reading training set {}", dir.display()))?;
+        set = Some(match set {
+            None => s,
+            Some(prev) => crate::data::TrainSet::merge(prev, s),
+        });
+    }
+    let set = set.context("no --coco directory given")?;
+    let info = set.info();
+    eprintln!(
+        "training {} ({} images, {} objects), preset {}, loss {:?}, {} steps of {}",
+        args.out.display(),
+        info.images,
+        info.objects,
+        if args.init.is_some() {
+            "from --init"
+        } else {
+            &net_cfg.preset
+        },
+        cfg.loss,
+        cfg.steps,
+        cfg.batch
+    );
+    let bar = ProgressBar::new(cfg.steps as u64);
+    bar.set_style(
+        ProgressStyle::with_template("{bar:30} {pos}/{len} [{elapsed_precise} ETA {eta}] {msg}")
+            .context("progress bar template")?,
+    );
+    let mut mean_rate = 0.0;
+    let mut progress = |e: &crate::train::LogEntry| {
+        mean_rate = if e.step == 1 {
+            e.samples_per_s
+        } else {
+            0.9 * mean_rate + 0.1 * e.samples_per_s
+        };
+        bar.set_position(e.step as u64);
+        let fmt = |v: Option<f64>| v.map_or_else(|| "-".to_string(), |v| format!("{v:.4}"));
+        bar.set_message(format!(
+            "loss {:.4} score {} mask {} {:.1} samples/s lr {:.2e}",
+            e.loss,
+            fmt(e.score_loss),
+            fmt(e.mask_loss),
+            mean_rate,
+            e.lr
+        ));
+    };
+    let opts = RunOptions {
+        init: args.init.clone(),
+        force: args.force,
+    };
+    let data: Arc<dyn Dataset> = Arc::new(set);
+    let report = train(&net_cfg, &cfg, data, &args.out, &opts, &mut progress)
+        .with_context(|| format!("training {}", args.out.display()))?;
+    bar.finish();
+    let secs_per_step = report.seconds / cfg.steps.max(1) as f64;
+    eprintln!(
+        "wrote {} ({} parameters) in {:.1} s ({:.3} s/step, {:.1} samples/s)",
+        report.dir.display(),
+        report.parameters,
+        report.seconds,
+        secs_per_step,
+        cfg.batch as f64 / secs_per_step.max(1e-9)
+    );
+    Ok(())
+}

@@ -1,0 +1,118 @@
+//! Parity of the exported ONNX graphs (run by tract) with the burn network they came from.
+
+use std::sync::Arc;
+
+use burn::module::Module;
+use burn::tensor::{Device, Distribution, Tensor};
+use commonfate_model::config::NetConfig;
+use commonfate_model::data::{BatchKind, Sampler, SamplingConfig, TrainImage, TrainSet, synthetic};
+use commonfate_model::export::{MASK_FILE, TRUNK_FILE, export_onnx};
+use commonfate_model::net::Net;
+use commonfate_model::train::{TrainConfig, Trainer};
+use rand::SeedableRng;
+use tract_onnx::prelude::{Framework, InferenceModelExt, IntoRunnable, tract_ndarray, tvec};
+
+fn values(v: &tract_onnx::prelude::TValue) -> Vec<f32> {
+    v.try_as_plain_ram()
+        .unwrap()
+        .as_slice::<f32>()
+        .unwrap()
+        .to_vec()
+}
+
+fn max_abs_diff(a: &[f32], b: &[f32]) -> f32 {
+    assert_eq!(a.len(), b.len());
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0, f32::max)
+}
+
+/// A tiny network with non-trivial weights and batch-norm statistics (a few training steps).
+fn trained_tiny() -> Net {
+    let cfg = NetConfig::tiny();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
+    let images = (0..3)
+        .map(|i| {
+            let (img, masks) = synthetic::image(80, 64, 2, &mut rng);
+            TrainImage::new(format!("{i}"), img, &masks)
+        })
+        .collect();
+    let set = Arc::new(TrainSet::from_images("parity", images));
+    let mut sampler = Sampler::new(set, &cfg, &SamplingConfig::default(), 7).unwrap();
+    let net = Net::new(&cfg, &Device::flex()).unwrap();
+    let train = TrainConfig {
+        lr: 0.05,
+        warmup: 0,
+        ..TrainConfig::default()
+    };
+    let mut trainer = Trainer::new(net, &train).unwrap();
+    for kind in [BatchKind::Score, BatchKind::Mask, BatchKind::Score] {
+        trainer.step(&sampler.batch(kind, 8)).unwrap();
+    }
+    trainer.finish().to_device(&Device::flex())
+}
+
+#[test]
+fn tract_runs_the_exported_graphs_like_burn() {
+    let net = trained_tiny();
+    let cfg = net.config().clone();
+    let dir = tempfile::tempdir().unwrap();
+    export_onnx(&net, dir.path()).unwrap();
+
+    let trunk = tract_onnx::onnx()
+        .model_for_path(dir.path().join(TRUNK_FILE))
+        .unwrap()
+        .into_optimized()
+        .unwrap()
+        .into_runnable()
+        .unwrap();
+    let mask = tract_onnx::onnx()
+        .model_for_path(dir.path().join(MASK_FILE))
+        .unwrap()
+        .into_optimized()
+        .unwrap()
+        .into_runnable()
+        .unwrap();
+
+    let device = Device::flex();
+    // Two image sizes through the same symbolic-size graph, one not square.
+    for (h, w) in [(64usize, 80usize), (48, 48)] {
+        let image = Tensor::<4>::random([1, 3, h, w], Distribution::Uniform(0.0, 1.0), &device);
+        let pixels = image.to_data().try_to_vec::<f32>().unwrap();
+        let features = net.features(image);
+        let score = net.score_map(features.clone());
+        let burn_f = features.to_data().try_to_vec::<f32>().unwrap();
+        let burn_s = score.to_data().try_to_vec::<f32>().unwrap();
+
+        let input = tract_ndarray::Array4::from_shape_vec((1, 3, h, w), pixels).unwrap();
+        let out = trunk
+            .run(tvec!(tract_onnx::prelude::Tensor::from(input).into()))
+            .unwrap();
+        assert_eq!(out[0].shape(), features.dims().as_slice());
+        assert_eq!(out[1].shape(), score.dims().as_slice());
+        let df = max_abs_diff(&burn_f, &values(&out[0]));
+        let ds = max_abs_diff(&burn_s, &values(&out[1]));
+        assert!(df <= 1e-4, "features differ by {df}");
+        assert!(ds <= 1e-4, "score differs by {ds}");
+    }
+
+    // The mask head on a batch of three windows.
+    let k = cfg.cells();
+    let windows = Tensor::<4>::random(
+        [3, cfg.feature_channels, k, k],
+        Distribution::Uniform(0.0, 2.0),
+        &device,
+    );
+    let window_values = windows.to_data().try_to_vec::<f32>().unwrap();
+    let burn_m = net.mask(windows).to_data().try_to_vec::<f32>().unwrap();
+    let input =
+        tract_ndarray::Array4::from_shape_vec((3, cfg.feature_channels, k, k), window_values)
+            .unwrap();
+    let out = mask
+        .run(tvec!(tract_onnx::prelude::Tensor::from(input).into()))
+        .unwrap();
+    assert_eq!(out[0].shape(), &[3, 1, cfg.mask_size, cfg.mask_size]);
+    let dm = max_abs_diff(&burn_m, &values(&out[0]));
+    assert!(dm <= 1e-4, "mask differs by {dm}");
+}
