@@ -262,6 +262,31 @@ pub fn save_model_dir(
     export_onnx(&net.valid(), dir)
 }
 
+/// Writes an untrained model directory (seeded random weights, ONNX, config): a starting
+/// point to serve before any training, and the fixture of serving tests.
+pub fn write_untrained(dir: &Path, net_cfg: &NetConfig, seed: u64) -> Result<(), ModelError> {
+    net_cfg.validate()?;
+    let device = Device::flex();
+    device.seed(seed);
+    let net = Net::new(net_cfg, &device)?;
+    let cfg = TrainConfig {
+        steps: 0,
+        seed,
+        ..TrainConfig::default()
+    };
+    let manifest = DataManifest {
+        data: DataInfo {
+            sources: Vec::new(),
+            images: 0,
+            objects: 0,
+        },
+        init: None,
+        steps: 0,
+        samples: 0,
+    };
+    save_model_dir(dir, &net, &cfg, &manifest, &[])
+}
+
 /// Builds the optimizer of `cfg`.
 fn optimizer(cfg: &TrainConfig) -> ModuleOptimizer {
     match cfg.optimizer {

@@ -104,6 +104,53 @@ pub struct ServerConfig {
     /// Log as JSON lines (for deployment) instead of human-readable text.
     #[arg(long, env = "COMMONFATE_LOG_JSON", default_value_t = false)]
     pub log_json: bool,
+
+    /// Model directory (from `commonfate train`) to register and serve at start-up. Without
+    /// it the server restores the version that was active, or serves none (503) until one
+    /// is uploaded or trained.
+    #[arg(long, env = "COMMONFATE_MODEL")]
+    pub model: Option<PathBuf>,
+
+    /// `POST /segment` requests allowed to wait for the engine; one more gets 429.
+    #[arg(long, env = "COMMONFATE_SEGMENT_QUEUE", default_value_t = 16)]
+    pub segment_queue: usize,
+
+    /// Threads of tract's matmul executor in the engine (1 = single-threaded).
+    #[arg(long, env = "COMMONFATE_TRACT_THREADS", default_value_t = 2)]
+    pub tract_threads: usize,
+
+    /// Retrain every this many new labelled interactions (0 = no scheduled training).
+    #[arg(long, env = "COMMONFATE_UPDATE_INTERVAL", default_value_t = 0)]
+    pub update_interval: u64,
+
+    /// Optimizer steps of one scheduled training run.
+    #[arg(long, env = "COMMONFATE_TRAIN_STEPS", default_value_t = 300)]
+    pub train_steps: usize,
+
+    /// Batch size of scheduled training.
+    #[arg(long, env = "COMMONFATE_TRAIN_BATCH", default_value_t = 32)]
+    pub train_batch: usize,
+
+    /// Mask loss of scheduled training: `rsl` (robust set loss, the paper's) or `ce`.
+    #[arg(long, env = "COMMONFATE_TRAIN_LOSS", default_value = "rsl")]
+    pub train_loss: String,
+
+    /// Network preset when the first run has no active model to start from (fast, paper, tiny).
+    #[arg(long, env = "COMMONFATE_TRAIN_PRESET", default_value = "fast")]
+    pub train_preset: String,
+
+    /// COCO directory to validate each trained model on (AP@0.5); with it a model whose AP
+    /// drops more than `--max-ap-drop` below the active one's is kept but not activated.
+    #[arg(long, env = "COMMONFATE_VALIDATION_COCO")]
+    pub validation_coco: Option<PathBuf>,
+
+    /// Largest tolerated drop of validation AP@0.5 (absolute) before a new model is rejected.
+    #[arg(long, env = "COMMONFATE_MAX_AP_DROP", default_value_t = 0.05)]
+    pub max_ap_drop: f64,
+
+    /// Images of the validation set used (the first N by id; 0 = all).
+    #[arg(long, env = "COMMONFATE_VALIDATION_IMAGES", default_value_t = 0)]
+    pub validation_images: usize,
 }
 
 impl ServerConfig {
@@ -125,6 +172,17 @@ impl ServerConfig {
             protect_reads: false,
             label_config: None,
             log_json: false,
+            model: None,
+            segment_queue: 16,
+            tract_threads: 2,
+            update_interval: 0,
+            train_steps: 300,
+            train_batch: 32,
+            train_loss: "rsl".into(),
+            train_preset: "fast".into(),
+            validation_coco: None,
+            max_ap_drop: 0.05,
+            validation_images: 0,
         }
     }
 

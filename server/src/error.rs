@@ -121,6 +121,11 @@ impl IntoResponse for ApiError {
             other => other.to_string(),
         };
         let mut resp = (status, Json(wire::ApiError::new(code, message))).into_response();
+        if status == StatusCode::TOO_MANY_REQUESTS || status == StatusCode::SERVICE_UNAVAILABLE {
+            // Both are transient: a worker waits this long (seconds) and retries.
+            resp.headers_mut()
+                .insert(header::RETRY_AFTER, header::HeaderValue::from_static("1"));
+        }
         if status == StatusCode::UNAUTHORIZED {
             resp.headers_mut().insert(
                 header::WWW_AUTHENTICATE,
@@ -159,6 +164,30 @@ impl From<MultipartError> for ApiError {
 impl From<crate::store::StoreError> for ApiError {
     fn from(e: crate::store::StoreError) -> Self {
         ApiError::Internal(e.into())
+    }
+}
+
+impl From<crate::engine::EngineError> for ApiError {
+    fn from(e: crate::engine::EngineError) -> Self {
+        use crate::engine::EngineError as E;
+        let m = e.to_string();
+        match e {
+            E::NoModel => ApiError::NotReady(m),
+            E::Busy(_) => ApiError::Overloaded(m),
+            E::Invalid(_) => ApiError::Unprocessable(m),
+            E::Failed(_) => ApiError::Internal(anyhow::anyhow!(m)),
+        }
+    }
+}
+
+impl From<crate::models::RegistryError> for ApiError {
+    fn from(e: crate::models::RegistryError) -> Self {
+        use crate::models::RegistryError as E;
+        match e {
+            E::Invalid(_) => ApiError::Unprocessable(e.to_string()),
+            E::NotFound(_) => ApiError::NotFound(e.to_string()),
+            other => ApiError::Internal(other.into()),
+        }
     }
 }
 

@@ -6,11 +6,14 @@
 pub mod bench;
 pub mod cli;
 pub mod config;
+pub mod engine;
 pub mod error;
 pub mod export;
 pub mod http;
 pub mod ingest;
 pub mod label;
+pub mod models;
+pub mod scheduler;
 pub mod startup;
 pub mod store;
 pub mod synth;

@@ -18,6 +18,7 @@ pub struct Application {
     listener: TcpListener,
     state: AppState,
     addr: SocketAddr,
+    scheduler: crate::scheduler::Scheduler,
 }
 
 impl Application {
@@ -31,7 +32,28 @@ impl Application {
             .await
             .with_context(|| format!("binding {}", config.addr))?;
         let addr = listener.local_addr().context("reading the bound address")?;
+        let interrupted = store
+            .fail_interrupted_runs()
+            .await
+            .context("marking interrupted training runs")?;
+        if interrupted > 0 {
+            tracing::warn!(
+                runs = interrupted,
+                "training runs interrupted by the last stop marked failed"
+            );
+        }
+        let cli_model = config.model.clone();
         let state = AppState::new(store, config, label_config);
+        state
+            .registry
+            .restore(cli_model.as_deref())
+            .await
+            .context("activating the model")?;
+        let scheduler = crate::scheduler::Scheduler::new(
+            state.store.clone(),
+            state.registry.clone(),
+            state.config.clone(),
+        );
         if !state.auth.enabled() {
             tracing::warn!("no worker or admin tokens configured: authentication is OFF");
         }
@@ -40,6 +62,7 @@ impl Application {
             listener,
             state,
             addr,
+            scheduler,
         })
     }
 
@@ -58,6 +81,11 @@ impl Application {
         &self.state
     }
 
+    /// The training scheduler (tests drive it with `step`).
+    pub fn scheduler(&self) -> &crate::scheduler::Scheduler {
+        &self.scheduler
+    }
+
     /// Serves until SIGINT or SIGTERM.
     pub async fn run_until_stopped(self) -> anyhow::Result<()> {
         self.run_until(shutdown_signal()).await
@@ -70,11 +98,20 @@ impl Application {
         stop: impl Future<Output = ()> + Send + 'static,
     ) -> anyhow::Result<()> {
         let store = self.state.store.clone();
+        let scheduler = (self.state.config.update_interval > 0).then(|| {
+            self.scheduler
+                .clone()
+                .spawn(std::time::Duration::from_secs(2))
+        });
         let app = router(self.state);
         axum::serve(self.listener, app)
             .with_graceful_shutdown(stop)
             .await
             .context("serving HTTP")?;
+        if let Some(s) = scheduler {
+            // A run in progress is abandoned; the next start marks it failed.
+            s.abort();
+        }
         store.close().await;
         tracing::info!("server stopped");
         Ok(())

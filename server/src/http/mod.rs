@@ -5,7 +5,11 @@ pub mod auth;
 pub mod dataset;
 pub mod health;
 pub mod interactions;
+pub mod models;
 pub mod ops;
+pub mod segment;
+#[cfg(test)]
+mod serving_tests;
 #[cfg(test)]
 mod tests;
 
@@ -50,11 +54,25 @@ pub struct AppState {
     pub ingest_waiting: Arc<AtomicUsize>,
     /// Prometheus registry handle.
     pub metrics: PrometheusHandle,
+    /// The inference engine (its own thread).
+    pub engine: crate::engine::Engine,
+    /// Model versions: registration and activation.
+    pub registry: crate::models::Registry,
 }
 
 impl AppState {
     /// State over an open store.
     pub fn new(store: Store, config: ServerConfig, label_config: LabelConfig) -> AppState {
+        let engine = crate::engine::Engine::start(config.segment_queue);
+        let registry = crate::models::Registry::new(
+            store.clone(),
+            engine.clone(),
+            &config.data,
+            commonfate_model::runtime::RuntimeOptions {
+                threads: config.tract_threads.max(1),
+            },
+            commonfate_model::proposals::ProposalOptions::default(),
+        );
         let limits = IngestLimits {
             max_image_pixels: config.max_image_pixels,
             max_cameras: config.max_cameras,
@@ -74,6 +92,8 @@ impl AppState {
             label_config: Arc::new(label_config),
             metrics: crate::telemetry::metrics_handle(),
             config: Arc::new(config),
+            engine,
+            registry,
         }
     }
 }
@@ -149,7 +169,7 @@ impl Modify for BearerScheme {
 /// The OpenAPI 3 document, generated from the handlers' annotations.
 #[derive(OpenApi)]
 #[openapi(
-    info(title = "commonfate", description = "Learning instance segmentation by interaction: interaction store, labels, dataset."),
+    info(title = "commonfate", description = "Learning instance segmentation by interaction: segmentation, interaction store, labels, dataset, model versions."),
     paths(
         health::healthz,
         interactions::create_interaction,
@@ -158,10 +178,18 @@ impl Modify for BearerScheme {
         interactions::delete_interaction,
         interactions::get_view_image,
         dataset::coco,
+        segment::segment,
+        models::list_models,
+        models::get_model,
+        models::get_onnx,
+        models::upload_model,
+        models::activate_model,
+        models::list_training,
         ops::metrics,
         ops::openapi,
     ),
-    components(schemas(ErrorDoc, RecordDoc, interactions::InteractionPage, health::Health)),
+    components(schemas(ErrorDoc, RecordDoc, interactions::InteractionPage, health::Health,
+        models::ModelList, models::TrainingList, crate::store::ModelVersion, crate::store::TrainingRun)),
     modifiers(&BearerScheme),
 )]
 pub struct ApiDoc;
@@ -206,6 +234,8 @@ pub fn router(state: AppState) -> Router {
         .merge(health::router())
         .merge(interactions::router())
         .merge(dataset::router())
+        .merge(segment::router())
+        .merge(models::router())
         .merge(ops::router())
         .fallback(not_found)
         .method_not_allowed_fallback(method_not_allowed)

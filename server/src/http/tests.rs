@@ -20,13 +20,13 @@ const BOUNDARY: &str = "XtestBOUNDARY";
 /// `(name, content type, bytes)` of the multipart parts.
 type Parts = Vec<(String, Option<&'static str>, Vec<u8>)>;
 
-struct TestApp {
-    state: AppState,
-    _dir: tempfile::TempDir,
+pub(crate) struct TestApp {
+    pub(crate) state: AppState,
+    pub(crate) _dir: tempfile::TempDir,
 }
 
 impl TestApp {
-    async fn new(tweak: impl FnOnce(&mut ServerConfig)) -> TestApp {
+    pub(crate) async fn new(tweak: impl FnOnce(&mut ServerConfig)) -> TestApp {
         let dir = tempfile::tempdir().unwrap();
         let mut cfg = ServerConfig::for_tests(dir.path());
         tweak(&mut cfg);
@@ -37,11 +37,14 @@ impl TestApp {
         }
     }
 
-    fn router(&self) -> Router {
+    pub(crate) fn router(&self) -> Router {
         router(self.state.clone())
     }
 
-    async fn send(&self, req: Request<Body>) -> (StatusCode, Vec<u8>, header::HeaderMap) {
+    pub(crate) async fn send(
+        &self,
+        req: Request<Body>,
+    ) -> (StatusCode, Vec<u8>, header::HeaderMap) {
         let resp = self.router().oneshot(req).await.unwrap();
         let status = resp.status();
         let headers = resp.headers().clone();
@@ -52,7 +55,7 @@ impl TestApp {
         (status, body, headers)
     }
 
-    async fn get(&self, uri: &str) -> (StatusCode, Vec<u8>, header::HeaderMap) {
+    pub(crate) async fn get(&self, uri: &str) -> (StatusCode, Vec<u8>, header::HeaderMap) {
         self.send(Request::get(uri).body(Body::empty()).unwrap())
             .await
     }
@@ -83,7 +86,7 @@ fn synth(seed: u64) -> SynthInteraction {
     SynthInteraction::generate(seed, 2, W, H)
 }
 
-fn error_code(v: &Value) -> &str {
+pub(crate) fn error_code(v: &Value) -> &str {
     v["error"]["code"]
         .as_str()
         .unwrap_or_else(|| panic!("not the error shape: {v}"))

@@ -9,6 +9,7 @@
 
 pub mod blobs;
 pub mod interactions;
+pub mod models;
 
 use std::path::Path;
 use std::str::FromStr;
@@ -20,6 +21,7 @@ use sqlx::sqlite::{SqliteConnectOptions, SqliteJournalMode, SqlitePoolOptions, S
 
 pub use blobs::{BlobError, BlobStore, sha256_hex};
 pub use interactions::*;
+pub use models::*;
 
 /// The migrations of `migrations/`, embedded at compile time.
 pub static MIGRATOR: sqlx::migrate::Migrator = sqlx::migrate!("../migrations");

@@ -1,0 +1,470 @@
+//! Router tests of serving: `POST /segment` statuses and answers, model versions (upload,
+//! activation, ONNX download), a corrupt model never replacing a good one, hot swap under a
+//! steady stream of requests, and agreement with `commonfate eval`'s predictions.
+
+use std::path::Path;
+use std::sync::Arc;
+
+use axum::body::Body;
+use axum::http::{Request, StatusCode, header};
+use commonfate_model::config::NetConfig;
+use commonfate_proto::mask::Mask;
+use commonfate_proto::wire::SegmentResponse;
+use serde_json::Value;
+
+use super::tests::{TestApp, error_code};
+use crate::config::Secret;
+use crate::synth::{multipart_body, png};
+
+const BOUNDARY: &str = "XmodelBOUNDARY";
+
+fn tiny() -> NetConfig {
+    NetConfig {
+        scales: vec![0.5, 1.0],
+        ..NetConfig::tiny()
+    }
+}
+
+fn write_model(dir: &Path, seed: u64) {
+    commonfate_model::train::write_untrained(dir, &tiny(), seed).unwrap();
+}
+
+fn scene_png(w: u32, h: u32) -> Vec<u8> {
+    png(&crate::engine::probe_image(w, h))
+}
+
+async fn with_model(
+    tweak: impl FnOnce(&mut crate::config::ServerConfig),
+) -> (TestApp, tempfile::TempDir) {
+    let app = TestApp::new(tweak).await;
+    let models = tempfile::tempdir().unwrap();
+    write_model(&models.path().join("a"), 1);
+    app.state
+        .registry
+        .restore(Some(&models.path().join("a")))
+        .await
+        .unwrap();
+    (app, models)
+}
+
+async fn segment(
+    app: &TestApp,
+    query: &str,
+    ct: &str,
+    body: Vec<u8>,
+) -> (StatusCode, Value, header::HeaderMap) {
+    let req = Request::post(format!("/segment{query}"))
+        .header(header::CONTENT_TYPE, ct)
+        .body(Body::from(body))
+        .unwrap();
+    let (s, b, h) = app.send(req).await;
+    (s, serde_json::from_slice(&b).unwrap_or(Value::Null), h)
+}
+
+fn model_parts(dir: &Path) -> Vec<(String, Option<&'static str>, Vec<u8>)> {
+    ["config.json", "trunk.onnx", "mask.onnx", "weights.bpk"]
+        .iter()
+        .map(|f| (f.to_string(), None, std::fs::read(dir.join(f)).unwrap()))
+        .collect()
+}
+
+async fn upload(
+    app: &TestApp,
+    parts: &[(String, Option<&str>, Vec<u8>)],
+    query: &str,
+    token: Option<&str>,
+) -> (StatusCode, Value) {
+    let mut req = Request::post(format!("/models{query}")).header(
+        header::CONTENT_TYPE,
+        format!("multipart/form-data; boundary={BOUNDARY}"),
+    );
+    if let Some(t) = token {
+        req = req.header(header::AUTHORIZATION, format!("Bearer {t}"));
+    }
+    let (s, b, _) = app
+        .send(
+            req.body(Body::from(multipart_body(parts, BOUNDARY)))
+                .unwrap(),
+        )
+        .await;
+    (s, serde_json::from_slice(&b).unwrap_or(Value::Null))
+}
+
+async fn post_empty(app: &TestApp, uri: &str) -> (StatusCode, Value) {
+    let (s, b, _) = app
+        .send(Request::post(uri).body(Body::empty()).unwrap())
+        .await;
+    (s, serde_json::from_slice(&b).unwrap_or(Value::Null))
+}
+
+#[tokio::test]
+async fn segment_without_a_model_is_503_with_retry_after() {
+    let app = TestApp::new(|_| {}).await;
+    let (s, v, h) = segment(&app, "", "image/png", scene_png(64, 48)).await;
+    assert_eq!(s, StatusCode::SERVICE_UNAVAILABLE, "{v}");
+    assert_eq!(error_code(&v), "not_ready");
+    assert!(v["error"]["message"].as_str().unwrap().contains("no model"));
+    assert_eq!(h.get(header::RETRY_AFTER).unwrap(), "1");
+    let (s, v, _) = app.get("/models").await;
+    assert_eq!(s, StatusCode::OK);
+    let v: Value = serde_json::from_slice(&v).unwrap();
+    assert_eq!(v["active"], Value::Null);
+    assert_eq!(v["models"].as_array().unwrap().len(), 0);
+}
+
+#[tokio::test]
+async fn segment_answers_hypotheses_consistent_with_their_masks() {
+    let (app, _m) = with_model(|_| {}).await;
+    let (s, v, _) = segment(&app, "?max=5", "image/png", scene_png(200, 150)).await;
+    assert_eq!(s, StatusCode::OK, "{v}");
+    let r: SegmentResponse = serde_json::from_value(v).unwrap();
+    assert_eq!(r.model_version, "v1");
+    assert_eq!((r.width, r.height), (200, 150));
+    assert!(!r.hypotheses.is_empty() && r.hypotheses.len() <= 5);
+    for (i, h) in r.hypotheses.iter().enumerate() {
+        assert_eq!(h.id as usize, i);
+        let m = Mask::from_rle(&h.mask).unwrap();
+        assert_eq!((m.width(), m.height()), (200, 150));
+        assert_eq!(m.area(), h.area);
+        assert_eq!(m.bbox().unwrap(), h.bbox);
+        assert_eq!(m.centroid().unwrap(), h.centroid);
+        assert!((0.0..=1.0).contains(&h.score));
+        if i > 0 {
+            assert!(h.score <= r.hypotheses[i - 1].score);
+        }
+    }
+    // min_score 1 keeps nothing above it.
+    let (s, v, _) = segment(&app, "?min_score=1", "image/png", scene_png(200, 150)).await;
+    assert_eq!(s, StatusCode::OK);
+    assert!(v["hypotheses"].as_array().unwrap().is_empty());
+}
+
+#[tokio::test]
+async fn segment_error_statuses() {
+    let (app, _m) = with_model(|c| c.max_body_bytes = 200_000).await;
+    let img = scene_png(64, 48);
+    let (s, v, _) = segment(&app, "", "text/plain", img.clone()).await;
+    assert_eq!(
+        (s, error_code(&v)),
+        (StatusCode::UNSUPPORTED_MEDIA_TYPE, "unsupported_media_type")
+    );
+    let (s, v, _) = segment(&app, "", "image/png", b"not a png at all".to_vec()).await;
+    assert_eq!(
+        (s, error_code(&v)),
+        (StatusCode::UNPROCESSABLE_ENTITY, "unprocessable")
+    );
+    let (s, v, _) = segment(&app, "", "image/jpeg", img.clone()).await;
+    assert_eq!(
+        s,
+        StatusCode::UNPROCESSABLE_ENTITY,
+        "PNG bytes sent as JPEG: {v}"
+    );
+    let (s, v, _) = segment(&app, "?max=0", "image/png", img.clone()).await;
+    assert_eq!(
+        (s, error_code(&v)),
+        (StatusCode::BAD_REQUEST, "bad_request")
+    );
+    let (s, _, _) = segment(&app, "?nms_iou=2", "image/png", img.clone()).await;
+    assert_eq!(s, StatusCode::BAD_REQUEST);
+    let (s, _, _) = segment(&app, "?bogus=1", "image/png", img.clone()).await;
+    assert_eq!(s, StatusCode::BAD_REQUEST);
+    let (s, v, _) = segment(&app, "", "image/png", vec![0u8; 300_000]).await;
+    assert_eq!(
+        (s, error_code(&v)),
+        (StatusCode::PAYLOAD_TOO_LARGE, "payload_too_large")
+    );
+    let (s, _, _) = app.get("/segment").await;
+    assert_eq!(s, StatusCode::METHOD_NOT_ALLOWED);
+}
+
+#[tokio::test]
+async fn segment_needs_a_worker_token_when_auth_is_on() {
+    let (app, _m) = with_model(|c| {
+        c.worker_tokens = vec![Secret::new("w")];
+        c.admin_tokens = vec![Secret::new("root")];
+    })
+    .await;
+    let (s, _, _) = segment(&app, "", "image/png", scene_png(64, 48)).await;
+    assert_eq!(s, StatusCode::UNAUTHORIZED);
+    let req = Request::post("/segment")
+        .header(header::CONTENT_TYPE, "image/png")
+        .header(header::AUTHORIZATION, "Bearer w")
+        .body(Body::from(scene_png(64, 48)))
+        .unwrap();
+    assert_eq!(app.send(req).await.0, StatusCode::OK);
+    // Model management is for admins.
+    let m = tempfile::tempdir().unwrap();
+    write_model(m.path(), 2);
+    let (s, _) = upload(&app, &model_parts(m.path()), "", Some("w")).await;
+    assert_eq!(s, StatusCode::FORBIDDEN);
+    let (s, v) = upload(&app, &model_parts(m.path()), "", Some("root")).await;
+    assert_eq!(s, StatusCode::CREATED, "{v}");
+}
+
+#[tokio::test]
+async fn models_list_get_onnx_upload_activate() {
+    let (app, _m) = with_model(|_| {}).await;
+    let (s, b, _) = app.get("/models").await;
+    assert_eq!(s, StatusCode::OK);
+    let v: Value = serde_json::from_slice(&b).unwrap();
+    assert_eq!(v["active"], "v1");
+    assert_eq!(v["models"][0]["source"], "cli");
+    assert_eq!(v["models"][0]["active"], true);
+    let (s, b, _) = app.get("/models/v1").await;
+    assert_eq!(s, StatusCode::OK);
+    let v1: Value = serde_json::from_slice(&b).unwrap();
+    let dir = app
+        .state
+        .config
+        .data
+        .join("models")
+        .join(v1["dir"].as_str().unwrap());
+    let (s, b, h) = app.get("/models/v1/onnx").await;
+    assert_eq!(s, StatusCode::OK);
+    assert_eq!(h.get(header::CONTENT_TYPE).unwrap(), "application/onnx");
+    assert_eq!(b, std::fs::read(dir.join("trunk.onnx")).unwrap());
+    let (_, b, _) = app.get("/models/1/onnx?part=mask").await;
+    assert_eq!(b, std::fs::read(dir.join("mask.onnx")).unwrap());
+    assert_eq!(
+        app.get("/models/v1/onnx?part=head").await.0,
+        StatusCode::BAD_REQUEST
+    );
+    assert_eq!(app.get("/models/v9").await.0, StatusCode::NOT_FOUND);
+    assert_eq!(app.get("/models/vx").await.0, StatusCode::BAD_REQUEST);
+    assert_eq!(
+        post_empty(&app, "/models/v9/activate").await.0,
+        StatusCode::NOT_FOUND
+    );
+
+    // Upload a second model: registered inactive, then activated.
+    let m = tempfile::tempdir().unwrap();
+    write_model(m.path(), 2);
+    let (s, v) = upload(&app, &model_parts(m.path()), "", None).await;
+    assert_eq!(s, StatusCode::CREATED, "{v}");
+    assert_eq!(
+        (v["version"].as_str(), v["active"].as_bool()),
+        (Some("v2"), Some(false))
+    );
+    assert!(v["metrics"]["probe_ms"].as_f64().unwrap() > 0.0);
+    let (_, r, _) = segment(&app, "", "image/png", scene_png(64, 48)).await;
+    assert_eq!(r["model_version"], "v1");
+    let (s, v) = post_empty(&app, "/models/v2/activate").await;
+    assert_eq!(
+        (s, v["active"].as_bool()),
+        (StatusCode::OK, Some(true)),
+        "{v}"
+    );
+    let (_, r, _) = segment(&app, "", "image/png", scene_png(64, 48)).await;
+    assert_eq!(r["model_version"], "v2");
+    let (_, b, _) = app.get("/models").await;
+    let v: Value = serde_json::from_slice(&b).unwrap();
+    assert_eq!(v["active"], "v2");
+    assert_eq!(v["models"][1]["active"], false);
+
+    // Upload with ?activate=true.
+    let (s, v) = upload(&app, &model_parts(m.path()), "?activate=true", None).await;
+    assert_eq!(
+        (s, v["version"].as_str()),
+        (StatusCode::CREATED, Some("v3"))
+    );
+    assert_eq!(app.state.engine.active_version().as_deref(), Some("v3"));
+}
+
+#[tokio::test]
+async fn corrupt_models_are_refused_and_the_old_one_keeps_serving() {
+    let (app, _m) = with_model(|_| {}).await;
+    let m = tempfile::tempdir().unwrap();
+    write_model(m.path(), 2);
+    let models_dir = app.state.config.data.join("models");
+    let entries = || std::fs::read_dir(&models_dir).unwrap().count();
+    let before = entries();
+
+    // A corrupt trunk.onnx is refused at upload: 422, nothing registered, nothing left.
+    let mut parts = model_parts(m.path());
+    let half = parts[1].2.len() / 2;
+    parts[1].2.truncate(half);
+    let (s, v) = upload(&app, &parts, "?activate=true", None).await;
+    assert_eq!(
+        (s, error_code(&v)),
+        (StatusCode::UNPROCESSABLE_ENTITY, "unprocessable"),
+        "{v}"
+    );
+    assert_eq!(entries(), before);
+    // Missing a required part.
+    let (s, v) = upload(&app, &model_parts(m.path())[..2], "", None).await;
+    assert_eq!(s, StatusCode::UNPROCESSABLE_ENTITY);
+    assert!(
+        v["error"]["message"]
+            .as_str()
+            .unwrap()
+            .contains("mask.onnx"),
+        "{v}"
+    );
+    // Unknown part.
+    let mut parts = model_parts(m.path());
+    parts.push(("evil.sh".into(), None, b"rm -rf".to_vec()));
+    assert_eq!(
+        upload(&app, &parts, "", None).await.0,
+        StatusCode::UNPROCESSABLE_ENTITY
+    );
+    assert_eq!(
+        app.state.store.list_model_versions().await.unwrap().len(),
+        1
+    );
+
+    // A good upload whose files are later corrupted on disk: activation answers 422.
+    let (s, v) = upload(&app, &model_parts(m.path()), "", None).await;
+    assert_eq!(s, StatusCode::CREATED);
+    let dir = models_dir.join(v["dir"].as_str().unwrap());
+    std::fs::write(dir.join("mask.onnx"), b"garbage").unwrap();
+    let (s, v) = post_empty(&app, "/models/v2/activate").await;
+    assert_eq!(
+        (s, error_code(&v)),
+        (StatusCode::UNPROCESSABLE_ENTITY, "unprocessable")
+    );
+    assert_eq!(app.state.engine.active_version().as_deref(), Some("v1"));
+    let (s, r, _) = segment(&app, "", "image/png", scene_png(64, 48)).await;
+    assert_eq!(
+        (s, r["model_version"].as_str()),
+        (StatusCode::OK, Some("v1"))
+    );
+    assert_eq!(
+        app.state
+            .store
+            .active_model_version()
+            .await
+            .unwrap()
+            .unwrap()
+            .version,
+        "v1"
+    );
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn hot_swap_under_four_clients_fails_no_request() {
+    let (app, _m) = with_model(|c| c.segment_queue = 64).await;
+    let m = tempfile::tempdir().unwrap();
+    write_model(m.path(), 2);
+    let (s, _) = upload(&app, &model_parts(m.path()), "", None).await;
+    assert_eq!(s, StatusCode::CREATED);
+    let app = Arc::new(app);
+    let stop = Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let swapped = Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let mut clients = Vec::new();
+    for _ in 0..4 {
+        let (app, stop, swapped) = (app.clone(), stop.clone(), swapped.clone());
+        clients.push(tokio::spawn(async move {
+            let mut seen = Vec::new();
+            while !stop.load(std::sync::atomic::Ordering::SeqCst) {
+                let after_swap = swapped.load(std::sync::atomic::Ordering::SeqCst);
+                let (s, v, _) = segment(&app, "", "image/png", scene_png(96, 80)).await;
+                assert_eq!(s, StatusCode::OK, "{v}");
+                let version = v["model_version"].as_str().unwrap().to_string();
+                if after_swap {
+                    assert_eq!(
+                        version, "v2",
+                        "a request sent after the swap returned got the old model"
+                    );
+                }
+                seen.push(version);
+            }
+            seen
+        }));
+    }
+    tokio::time::sleep(std::time::Duration::from_millis(300)).await;
+    let (s, v) = post_empty(&app, "/models/v2/activate").await;
+    assert_eq!(s, StatusCode::OK, "{v}");
+    swapped.store(true, std::sync::atomic::Ordering::SeqCst);
+    tokio::time::sleep(std::time::Duration::from_millis(300)).await;
+    stop.store(true, std::sync::atomic::Ordering::SeqCst);
+    let mut all = Vec::new();
+    for c in clients {
+        all.extend(c.await.unwrap());
+    }
+    assert!(
+        all.iter().any(|v| v == "v1") && all.iter().any(|v| v == "v2"),
+        "{all:?}"
+    );
+    assert!(all.iter().all(|v| v == "v1" || v == "v2"));
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn full_queue_answers_429_with_retry_after() {
+    let (app, _m) = with_model(|c| c.segment_queue = 1).await;
+    let app = Arc::new(app);
+    let img = scene_png(430, 350);
+    let mut tasks = Vec::new();
+    for _ in 0..24 {
+        let (app, img) = (app.clone(), img.clone());
+        tasks.push(tokio::spawn(async move {
+            let (s, _, h) = segment(&app, "", "image/png", img).await;
+            (s, h.get(header::RETRY_AFTER).cloned())
+        }));
+    }
+    let mut busy = 0;
+    for t in tasks {
+        let (s, retry) = t.await.unwrap();
+        match s {
+            StatusCode::OK => {}
+            StatusCode::TOO_MANY_REQUESTS => {
+                busy += 1;
+                assert_eq!(retry.unwrap(), "1");
+            }
+            other => panic!("unexpected {other}"),
+        }
+    }
+    assert!(
+        busy > 0,
+        "24 simultaneous requests on a queue of 1 never saw 429"
+    );
+}
+
+#[tokio::test]
+async fn segment_matches_eval_predictions_on_sim_test_images() {
+    use commonfate_worker::sim::dataset::{DatasetSpec, Preset, write_dataset};
+    let (app, m) = with_model(|_| {}).await;
+    let data = tempfile::tempdir().unwrap();
+    let spec = DatasetSpec {
+        count: 2,
+        ..DatasetSpec::preset(Preset::Test, 3)
+    };
+    let coco = data.path().join("test");
+    write_dataset(&spec, &coco, false, 1, &|| {}).unwrap();
+    let gt = commonfate_proto::coco::CocoDataset::load(&coco).unwrap();
+    let engine = commonfate_model::proposals::ProposalEngine::load(
+        &m.path().join("a"),
+        &commonfate_model::runtime::RuntimeOptions { threads: 2 },
+    )
+    .unwrap();
+    let out = commonfate_model::eval_cli::evaluate_dir(
+        &engine,
+        &coco,
+        &gt,
+        &commonfate_model::proposals::ProposalOptions::default(),
+        &indicatif::ProgressBar::hidden(),
+    )
+    .unwrap();
+    let mut compared = 0;
+    for img in &gt.images {
+        let bytes =
+            std::fs::read(commonfate_proto::coco::CocoDataset::image_path(&coco, img)).unwrap();
+        let (s, v, _) = segment(&app, "?max=100", "image/png", bytes).await;
+        assert_eq!(s, StatusCode::OK, "{v}");
+        let r: SegmentResponse = serde_json::from_value(v).unwrap();
+        let want: Vec<_> = out
+            .detections
+            .iter()
+            .filter(|d| d.image_id == img.id)
+            .collect();
+        assert_eq!(r.hypotheses.len(), want.len(), "image {}", img.id);
+        for (h, d) in r.hypotheses.iter().zip(&want) {
+            assert_eq!(h.mask, d.segmentation);
+            assert!((h.score - d.score).abs() < 1e-9);
+            compared += 1;
+        }
+    }
+    assert!(
+        compared > 0,
+        "the model proposed nothing: the comparison would be vacuous"
+    );
+}

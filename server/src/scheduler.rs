@@ -1,0 +1,389 @@
+//! The training scheduler: every `--update-interval` new labelled interactions, train in the
+//! background from the active model's weights on the store's positive examples (robust set
+//! loss by default), export, validate, register a new version and hot-swap it.
+//!
+//! Training runs on a blocking thread (burn's CPU backend), never on tokio's workers. One run
+//! at a time: [`Scheduler::step`] does a whole run when one is due and is what tests call;
+//! [`Scheduler::spawn`] calls it in a loop.
+//!
+//! Data: positives only. A positive is an image (`before` of a pick, `after` of a place) with
+//! the one object the interaction moved; the other objects in it are unlabelled, so the
+//! sampler's random negatives may occasionally land on one — the label noise the paper lives
+//! with. Negative labels (nothing moved) carry no mask and are left out: an object-free image
+//! would teach that the whole scene is background.
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Duration;
+
+use anyhow::Context;
+use commonfate_model::config::NetConfig;
+use commonfate_model::data::{Dataset, TrainImage, TrainSet};
+use commonfate_model::eval::EvalReport;
+use commonfate_model::loss::{MaskLoss, RslParams};
+use commonfate_model::proposals::{ProposalEngine, ProposalOptions};
+use commonfate_model::train::{RunOptions, TrainConfig, files, train};
+use commonfate_proto::coco::CocoDataset;
+use commonfate_proto::mask::Mask;
+
+use crate::config::ServerConfig;
+use crate::label::Outcome;
+use crate::models::{Registration, Registry};
+use crate::store::{ExampleFilter, ModelSource, NewTrainingRun, RunState, Store};
+
+/// Most positive examples one run trains on (the most recent ones): bounds its memory
+/// (≈ 0.45 MB per 430×350 image).
+pub const MAX_EXAMPLES: usize = 3000;
+
+/// The scheduler. Cheap to clone.
+#[derive(Debug, Clone)]
+pub struct Scheduler {
+    store: Store,
+    registry: Registry,
+    config: Arc<ServerConfig>,
+    busy: Arc<AtomicBool>,
+}
+
+/// What one [`Scheduler::step`] did.
+#[derive(Debug, Clone, PartialEq)]
+pub enum StepOutcome {
+    /// Not enough new labelled interactions (`pending` of `interval`).
+    NotDue {
+        /// New labelled interactions since the last run.
+        pending: i64,
+    },
+    /// No positive example yet: nothing to train on.
+    NoPositives,
+    /// A run finished; its id, state and the version it produced.
+    Ran {
+        /// Training run id.
+        run: i64,
+        /// Its final state.
+        state: RunState,
+        /// The version registered (`None` when the run failed).
+        version: Option<String>,
+    },
+}
+
+fn mask_loss(name: &str) -> anyhow::Result<MaskLoss> {
+    match name {
+        "rsl" => Ok(MaskLoss::Rsl(RslParams::default())),
+        "ce" => Ok(MaskLoss::Ce),
+        other => anyhow::bail!("--train-loss must be rsl or ce, not {other:?}"),
+    }
+}
+
+/// AP@0.5 (and @0.3) of `dir`'s model on the validation set (blocking).
+fn validate_model(
+    model_dir: &Path,
+    coco_dir: &Path,
+    limit: usize,
+    threads: usize,
+) -> anyhow::Result<EvalReport> {
+    let engine = ProposalEngine::load(
+        model_dir,
+        &commonfate_model::runtime::RuntimeOptions { threads },
+    )?;
+    let mut gt = CocoDataset::load(coco_dir)
+        .with_context(|| format!("reading validation set {}", coco_dir.display()))?;
+    gt.images.sort_by_key(|i| i.id);
+    if limit > 0 {
+        gt.images.truncate(limit);
+        let keep: std::collections::HashSet<u64> = gt.images.iter().map(|i| i.id).collect();
+        gt.annotations.retain(|a| keep.contains(&a.image_id));
+    }
+    let bar = indicatif::ProgressBar::hidden();
+    let out = commonfate_model::eval_cli::evaluate_dir(
+        &engine,
+        coco_dir,
+        &gt,
+        &ProposalOptions::default(),
+        &bar,
+    )?;
+    Ok(out.report)
+}
+
+fn ap50(r: &EvalReport) -> f64 {
+    r.summary().ap50
+}
+
+impl Scheduler {
+    /// A scheduler over the server's store and registry.
+    pub fn new(store: Store, registry: Registry, config: Arc<ServerConfig>) -> Scheduler {
+        Scheduler {
+            store,
+            registry,
+            config,
+            busy: Arc::new(AtomicBool::new(false)),
+        }
+    }
+
+    /// Whether a run is in progress.
+    pub fn busy(&self) -> bool {
+        self.busy.load(Ordering::Relaxed)
+    }
+
+    /// Runs the loop in the background: checks every `poll` whether a run is due.
+    pub fn spawn(self, poll: Duration) -> tokio::task::JoinHandle<()> {
+        tokio::spawn(async move {
+            loop {
+                tokio::time::sleep(poll).await;
+                match self.step().await {
+                    Ok(StepOutcome::Ran {
+                        run,
+                        state,
+                        version,
+                    }) => {
+                        tracing::info!(run, ?state, ?version, "training run finished")
+                    }
+                    Ok(_) => {}
+                    Err(e) => tracing::error!(error = %format!("{e:#}"), "training scheduler"),
+                }
+            }
+        })
+    }
+
+    /// Does one training run if `--update-interval` new labelled interactions have arrived
+    /// since the last (successful or rejected) run; `force` runs regardless of the count.
+    pub async fn step(&self) -> anyhow::Result<StepOutcome> {
+        self.step_inner(false).await
+    }
+
+    /// Does one training run now (if there are positives), whatever the count.
+    pub async fn run_now(&self) -> anyhow::Result<StepOutcome> {
+        self.step_inner(true).await
+    }
+
+    async fn step_inner(&self, force: bool) -> anyhow::Result<StepOutcome> {
+        let interval = self.config.update_interval;
+        let last = self.store.last_trained_upto().await?;
+        let (pending, upto) = self.store.labelled_interactions_after(last).await?;
+        if !force && (interval == 0 || (pending as u64) < interval) {
+            return Ok(StepOutcome::NotDue { pending });
+        }
+        if self.busy.swap(true, Ordering::SeqCst) {
+            return Ok(StepOutcome::NotDue { pending });
+        }
+        let result = self.run(upto).await;
+        self.busy.store(false, Ordering::SeqCst);
+        result
+    }
+
+    async fn run(&self, upto: i64) -> anyhow::Result<StepOutcome> {
+        let rows: Vec<_> = self
+            .store
+            .list_examples(&ExampleFilter {
+                outcome: Some(Outcome::Positive),
+                ..ExampleFilter::default()
+            })
+            .await?
+            .into_iter()
+            .filter(|r| r.label.interaction_id as i64 <= upto && r.label.rle.is_some())
+            .collect();
+        if rows.is_empty() {
+            return Ok(StepOutcome::NoPositives);
+        }
+        let rows = rows[rows.len().saturating_sub(MAX_EXAMPLES)..].to_vec();
+        let interactions: std::collections::HashSet<u64> =
+            rows.iter().map(|r| r.label.interaction_id).collect();
+        let active = self.store.active_model_version().await?;
+        let init_dir = active
+            .as_ref()
+            .map(|v| self.registry.version_dir(v))
+            .filter(|d| d.join(files::WEIGHTS).is_file());
+        let parent_id = init_dir.as_ref().and(active.as_ref()).map(|v| v.id);
+        let steps = self.config.train_steps;
+        let loss = self.config.train_loss.clone();
+        let run_id = self
+            .store
+            .start_training_run(&NewTrainingRun {
+                parent_id,
+                upto_interaction: upto,
+                examples: rows.len() as i64,
+                positives: rows.len() as i64,
+                steps: steps as i64,
+                loss: loss.clone(),
+            })
+            .await?;
+        tracing::info!(run = run_id, examples = rows.len(), interactions = interactions.len(), upto, parent = ?parent_id, "training run started");
+        let work = self
+            .config
+            .data
+            .join("training")
+            .join(format!("run-{run_id}"));
+        let outcome = self
+            .train_register(
+                run_id,
+                &rows,
+                &work,
+                init_dir,
+                parent_id,
+                upto,
+                &interactions,
+            )
+            .await;
+        let _ = std::fs::remove_dir_all(&work);
+        match outcome {
+            Ok((state, version, metrics, message)) => {
+                self.store
+                    .finish_training_run(
+                        run_id,
+                        state,
+                        parse_id(&version),
+                        &metrics,
+                        message.as_deref(),
+                    )
+                    .await?;
+                Ok(StepOutcome::Ran {
+                    run: run_id,
+                    state,
+                    version: Some(version),
+                })
+            }
+            Err(e) => {
+                let msg = format!("{e:#}");
+                tracing::error!(run = run_id, error = %msg, "training run failed");
+                self.store
+                    .finish_training_run(
+                        run_id,
+                        RunState::Failed,
+                        None,
+                        &serde_json::json!({}),
+                        Some(&msg),
+                    )
+                    .await?;
+                Ok(StepOutcome::Ran {
+                    run: run_id,
+                    state: RunState::Failed,
+                    version: None,
+                })
+            }
+        }
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    async fn train_register(
+        &self,
+        run_id: i64,
+        rows: &[crate::store::ExampleRow],
+        work: &Path,
+        init_dir: Option<PathBuf>,
+        parent_id: Option<i64>,
+        upto: i64,
+        interactions: &std::collections::HashSet<u64>,
+    ) -> anyhow::Result<(RunState, String, serde_json::Value, Option<String>)> {
+        // Decode the examples (blocking: PNG decoding of up to MAX_EXAMPLES images).
+        let blobs = self.store.blobs().clone();
+        let n_rows = rows.len();
+        let rows = rows.to_vec();
+        let set = tokio::task::spawn_blocking(move || -> anyhow::Result<TrainSet> {
+            let mut images = Vec::with_capacity(rows.len());
+            for r in &rows {
+                let bytes = blobs
+                    .get(&r.image_sha256)?
+                    .with_context(|| format!("image blob {} is missing", r.image_sha256))?;
+                let rgb = image::load_from_memory(&bytes)
+                    .with_context(|| format!("decoding the image of label {}", r.label.id))?
+                    .to_rgb8();
+                let rle = r.label.rle.as_ref().context("positive without a mask")?;
+                let mask =
+                    Mask::from_rle(rle).with_context(|| format!("mask of label {}", r.label.id))?;
+                images.push(TrainImage::new(
+                    format!("label-{}", r.label.id),
+                    rgb,
+                    std::slice::from_ref(&mask),
+                ));
+            }
+            Ok(TrainSet::from_images("interaction store", images))
+        })
+        .await??;
+        let net_cfg = NetConfig::preset(&self.config.train_preset)?;
+        let cfg = TrainConfig {
+            steps: self.config.train_steps,
+            batch: self.config.train_batch,
+            loss: mask_loss(&self.config.train_loss)?,
+            seed: run_id as u64,
+            // Fine-tuning: a shorter warm-up than from scratch.
+            warmup: if init_dir.is_some() { 10 } else { 50 },
+            ..TrainConfig::default()
+        };
+        let out = work.join("model");
+        let opts = RunOptions {
+            init: init_dir,
+            force: true,
+        };
+        let data: Arc<dyn Dataset> = Arc::new(set);
+        let report = tokio::task::spawn_blocking({
+            let out = out.clone();
+            move || train(&net_cfg, &cfg, data, &out, &opts, &mut |_| {})
+        })
+        .await??;
+        let last = report.log.last();
+        let mut metrics = serde_json::json!({
+            "train_seconds": report.seconds,
+            "loss": last.map(|e| e.loss),
+            "score_loss": last.and_then(|e| e.score_loss),
+            "mask_loss": last.and_then(|e| e.mask_loss),
+            "training_run": run_id,
+        });
+        let mut state = RunState::Succeeded;
+        let mut message = None;
+        if let Some(coco) = self.config.validation_coco.clone() {
+            let (limit, threads) = (
+                self.config.validation_images,
+                self.config.tract_threads.max(1),
+            );
+            let new_dir = out.clone();
+            let old_dir = self
+                .store
+                .active_model_version()
+                .await?
+                .map(|v| self.registry.version_dir(&v));
+            let (new_ap, old_ap) = tokio::task::spawn_blocking(move || -> anyhow::Result<_> {
+                let new = ap50(&validate_model(&new_dir, &coco, limit, threads)?);
+                let old = match old_dir {
+                    Some(d) => Some(ap50(&validate_model(&d, &coco, limit, threads)?)),
+                    None => None,
+                };
+                Ok((new, old))
+            })
+            .await??;
+            metrics["validation_ap50"] = serde_json::json!(new_ap);
+            metrics["validation_ap50_active"] = serde_json::json!(old_ap);
+            if let Some(old) = old_ap
+                && new_ap < old - self.config.max_ap_drop
+            {
+                state = RunState::Rejected;
+                message = Some(format!(
+                    "validation AP@0.5 {new_ap:.3} is more than {} below the active model's {old:.3}",
+                    self.config.max_ap_drop
+                ));
+            }
+        }
+        let (version, loaded) = self
+            .registry
+            .register_dir(
+                &out,
+                Registration {
+                    source: ModelSource::Training,
+                    parent_id,
+                    interactions_seen: Some(interactions.len() as i64),
+                    data: Some(serde_json::json!({
+                        "positives": n_rows,
+                        "upto_interaction": upto,
+                    })),
+                    metrics: metrics.clone(),
+                },
+            )
+            .await?;
+        if state == RunState::Succeeded {
+            self.registry.activate_loaded(version.id, loaded).await?;
+        }
+        Ok((state, version.version, metrics, message))
+    }
+}
+
+fn parse_id(version: &str) -> Option<i64> {
+    crate::store::parse_version_name(version)
+}

@@ -1,0 +1,456 @@
+//! Model versions, the active-model pointer and training runs.
+//!
+//! A version's files live in `DATA/models/<dir>/`; its row is inserted only after the files
+//! are durable and the model has loaded and passed the probe, so every row names a model
+//! that can be served.
+
+use serde::Serialize;
+use sqlx::Row;
+use sqlx::sqlite::SqliteRow;
+use utoipa::ToSchema;
+
+use super::{Store, StoreError};
+
+/// How a model version came to be.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum ModelSource {
+    /// `POST /models`.
+    Upload,
+    /// `commonfate serve --model DIR`.
+    Cli,
+    /// The training scheduler.
+    Training,
+}
+
+impl ModelSource {
+    fn as_str(self) -> &'static str {
+        match self {
+            ModelSource::Upload => "upload",
+            ModelSource::Cli => "cli",
+            ModelSource::Training => "training",
+        }
+    }
+
+    fn parse(s: &str) -> Result<Self, StoreError> {
+        match s {
+            "upload" => Ok(ModelSource::Upload),
+            "cli" => Ok(ModelSource::Cli),
+            "training" => Ok(ModelSource::Training),
+            other => Err(StoreError::Corrupt(format!("model source {other:?}"))),
+        }
+    }
+}
+
+/// The public name of version `id` (`v<id>`), used in `/segment` answers and interactions.
+pub fn version_name(id: i64) -> String {
+    format!("v{id}")
+}
+
+/// Parses `v<id>` (or a bare number) back to the row id.
+pub fn parse_version_name(s: &str) -> Option<i64> {
+    s.strip_prefix('v')
+        .unwrap_or(s)
+        .parse()
+        .ok()
+        .filter(|&n| n > 0)
+}
+
+/// A model version to insert.
+#[derive(Debug, Clone)]
+pub struct NewModelVersion {
+    /// Where it came from.
+    pub source: ModelSource,
+    /// The version it was trained from.
+    pub parent_id: Option<i64>,
+    /// Directory name under `DATA/models/`.
+    pub dir: String,
+    /// Its `config.json`.
+    pub config: serde_json::Value,
+    /// Labelled interactions its training data held.
+    pub interactions_seen: Option<i64>,
+    /// Counts of its training data.
+    pub data: Option<serde_json::Value>,
+    /// Metrics known at registration (validation AP, losses).
+    pub metrics: serde_json::Value,
+    /// sha256 over both ONNX files.
+    pub onnx_sha256: String,
+}
+
+/// A stored model version.
+#[derive(Debug, Clone, Serialize, ToSchema)]
+pub struct ModelVersion {
+    /// Row id.
+    pub id: i64,
+    /// `v<id>`: the name `/segment` answers carry.
+    pub version: String,
+    /// Where it came from.
+    pub source: ModelSource,
+    /// The version it was fine-tuned from.
+    pub parent: Option<String>,
+    /// Registration time, unix ms.
+    pub created_at_ms: i64,
+    /// Directory name under `DATA/models/`.
+    pub dir: String,
+    /// Network configuration.
+    #[schema(value_type = Object)]
+    pub config: serde_json::Value,
+    /// Labelled interactions in its training data (scheduler versions).
+    pub interactions_seen: Option<i64>,
+    /// Counts of its training data.
+    #[schema(value_type = Option<Object>)]
+    pub data: Option<serde_json::Value>,
+    /// Metrics (validation AP, evaluations).
+    #[schema(value_type = Object)]
+    pub metrics: serde_json::Value,
+    /// sha256 over trunk.onnx then mask.onnx.
+    pub onnx_sha256: String,
+    /// Whether it is the version being served.
+    pub active: bool,
+}
+
+/// State of a training run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum RunState {
+    /// Training now.
+    Running,
+    /// Trained, registered and activated.
+    Succeeded,
+    /// Trained and registered, but kept inactive: validation AP dropped too far.
+    Rejected,
+    /// Failed (message says why); nothing was registered.
+    Failed,
+}
+
+impl RunState {
+    fn as_str(self) -> &'static str {
+        match self {
+            RunState::Running => "running",
+            RunState::Succeeded => "succeeded",
+            RunState::Rejected => "rejected",
+            RunState::Failed => "failed",
+        }
+    }
+
+    fn parse(s: &str) -> Result<Self, StoreError> {
+        match s {
+            "running" => Ok(RunState::Running),
+            "succeeded" => Ok(RunState::Succeeded),
+            "rejected" => Ok(RunState::Rejected),
+            "failed" => Ok(RunState::Failed),
+            other => Err(StoreError::Corrupt(format!("run state {other:?}"))),
+        }
+    }
+}
+
+/// A training run.
+#[derive(Debug, Clone, Serialize, ToSchema)]
+pub struct TrainingRun {
+    /// Row id.
+    pub id: i64,
+    /// State.
+    pub state: RunState,
+    /// Start, unix ms.
+    pub started_at_ms: i64,
+    /// End, unix ms.
+    pub finished_at_ms: Option<i64>,
+    /// Version it started from.
+    pub parent: Option<String>,
+    /// Version it produced.
+    pub result: Option<String>,
+    /// Labelled interactions up to this id were in its data.
+    pub upto_interaction: i64,
+    /// Training images (labelled examples).
+    pub examples: i64,
+    /// Positive examples among them.
+    pub positives: i64,
+    /// Optimizer steps.
+    pub steps: i64,
+    /// `rsl` or `ce`.
+    pub loss: String,
+    /// Final losses, seconds, validation AP.
+    #[schema(value_type = Object)]
+    pub metrics: serde_json::Value,
+    /// Why it failed or was rejected.
+    pub message: Option<String>,
+}
+
+/// A training run to start.
+#[derive(Debug, Clone)]
+pub struct NewTrainingRun {
+    /// Version it starts from.
+    pub parent_id: Option<i64>,
+    /// Last interaction id in its data.
+    pub upto_interaction: i64,
+    /// Examples in its data.
+    pub examples: i64,
+    /// Positives among them.
+    pub positives: i64,
+    /// Steps.
+    pub steps: i64,
+    /// Loss name.
+    pub loss: String,
+}
+
+fn now_ms() -> i64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_millis() as i64)
+        .unwrap_or(0)
+}
+
+fn json_col(row: &SqliteRow, col: &str) -> Result<serde_json::Value, StoreError> {
+    let text: String = row.try_get(col)?;
+    serde_json::from_str(&text).map_err(|e| StoreError::Corrupt(format!("{col}: {e}")))
+}
+
+fn opt_json_col(row: &SqliteRow, col: &str) -> Result<Option<serde_json::Value>, StoreError> {
+    let text: Option<String> = row.try_get(col)?;
+    text.map(|t| serde_json::from_str(&t).map_err(|e| StoreError::Corrupt(format!("{col}: {e}"))))
+        .transpose()
+}
+
+const VERSION_COLUMNS: &str = "m.id, m.source, m.parent_id, m.created_at_ms, m.dir, m.config_json, \
+     m.interactions_seen, m.data_json, m.metrics_json, m.onnx_sha256, \
+     (a.version_id IS NOT NULL) AS active";
+
+fn version_from_row(row: &SqliteRow) -> Result<ModelVersion, StoreError> {
+    let id: i64 = row.try_get("id")?;
+    let parent: Option<i64> = row.try_get("parent_id")?;
+    let source: String = row.try_get("source")?;
+    Ok(ModelVersion {
+        id,
+        version: version_name(id),
+        source: ModelSource::parse(&source)?,
+        parent: parent.map(version_name),
+        created_at_ms: row.try_get("created_at_ms")?,
+        dir: row.try_get("dir")?,
+        config: json_col(row, "config_json")?,
+        interactions_seen: row.try_get("interactions_seen")?,
+        data: opt_json_col(row, "data_json")?,
+        metrics: json_col(row, "metrics_json")?,
+        onnx_sha256: row.try_get("onnx_sha256")?,
+        active: row.try_get::<bool, _>("active")?,
+    })
+}
+
+const RUN_COLUMNS: &str = "id, state, started_at_ms, finished_at_ms, parent_id, result_id, \
+     upto_interaction, examples, positives, steps, loss, metrics_json, message";
+
+fn run_from_row(row: &SqliteRow) -> Result<TrainingRun, StoreError> {
+    let state: String = row.try_get("state")?;
+    let parent: Option<i64> = row.try_get("parent_id")?;
+    let result: Option<i64> = row.try_get("result_id")?;
+    Ok(TrainingRun {
+        id: row.try_get("id")?,
+        state: RunState::parse(&state)?,
+        started_at_ms: row.try_get("started_at_ms")?,
+        finished_at_ms: row.try_get("finished_at_ms")?,
+        parent: parent.map(version_name),
+        result: result.map(version_name),
+        upto_interaction: row.try_get("upto_interaction")?,
+        examples: row.try_get("examples")?,
+        positives: row.try_get("positives")?,
+        steps: row.try_get("steps")?,
+        loss: row.try_get("loss")?,
+        metrics: json_col(row, "metrics_json")?,
+        message: row.try_get("message")?,
+    })
+}
+
+impl Store {
+    /// Registers a model version (its files must already be in place); returns its id.
+    pub async fn insert_model_version(&self, v: &NewModelVersion) -> Result<i64, StoreError> {
+        let _guard = self.write_lock.lock().await;
+        let id: i64 = sqlx::query_scalar(
+            "INSERT INTO model_versions (source, parent_id, created_at_ms, dir, config_json, \
+             interactions_seen, data_json, metrics_json, onnx_sha256) \
+             VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?) RETURNING id",
+        )
+        .bind(v.source.as_str())
+        .bind(v.parent_id)
+        .bind(now_ms())
+        .bind(&v.dir)
+        .bind(v.config.to_string())
+        .bind(v.interactions_seen)
+        .bind(v.data.as_ref().map(|d| d.to_string()))
+        .bind(v.metrics.to_string())
+        .bind(&v.onnx_sha256)
+        .fetch_one(&self.pool)
+        .await?;
+        Ok(id)
+    }
+
+    /// All model versions, newest first.
+    pub async fn list_model_versions(&self) -> Result<Vec<ModelVersion>, StoreError> {
+        let rows = sqlx::query(&format!(
+            "SELECT {VERSION_COLUMNS} FROM model_versions m \
+             LEFT JOIN active_model a ON a.version_id = m.id ORDER BY m.id DESC"
+        ))
+        .fetch_all(&self.pool)
+        .await?;
+        rows.iter().map(version_from_row).collect()
+    }
+
+    /// One model version.
+    pub async fn get_model_version(&self, id: i64) -> Result<Option<ModelVersion>, StoreError> {
+        let row = sqlx::query(&format!(
+            "SELECT {VERSION_COLUMNS} FROM model_versions m \
+             LEFT JOIN active_model a ON a.version_id = m.id WHERE m.id = ?"
+        ))
+        .bind(id)
+        .fetch_optional(&self.pool)
+        .await?;
+        row.as_ref().map(version_from_row).transpose()
+    }
+
+    /// The version marked active, if any.
+    pub async fn active_model_version(&self) -> Result<Option<ModelVersion>, StoreError> {
+        let id: Option<i64> = sqlx::query_scalar("SELECT version_id FROM active_model")
+            .fetch_optional(&self.pool)
+            .await?;
+        match id {
+            Some(id) => self.get_model_version(id).await,
+            None => Ok(None),
+        }
+    }
+
+    /// Marks `id` as the active version.
+    pub async fn set_active_model(&self, id: i64) -> Result<(), StoreError> {
+        let _guard = self.write_lock.lock().await;
+        sqlx::query(
+            "INSERT INTO active_model (singleton, version_id, activated_at_ms) VALUES (1, ?, ?) \
+             ON CONFLICT (singleton) DO UPDATE SET version_id = excluded.version_id, \
+             activated_at_ms = excluded.activated_at_ms",
+        )
+        .bind(id)
+        .bind(now_ms())
+        .execute(&self.pool)
+        .await?;
+        Ok(())
+    }
+
+    /// Merges `patch`'s keys into the version's metrics object.
+    pub async fn merge_model_metrics(
+        &self,
+        id: i64,
+        patch: &serde_json::Value,
+    ) -> Result<(), StoreError> {
+        let _guard = self.write_lock.lock().await;
+        let text: Option<String> =
+            sqlx::query_scalar("SELECT metrics_json FROM model_versions WHERE id = ?")
+                .bind(id)
+                .fetch_optional(&self.pool)
+                .await?;
+        let Some(text) = text else {
+            return Err(StoreError::Corrupt(format!("no model version {id}")));
+        };
+        let mut metrics: serde_json::Value = serde_json::from_str(&text)
+            .map_err(|e| StoreError::Corrupt(format!("metrics_json: {e}")))?;
+        if let (Some(m), Some(p)) = (metrics.as_object_mut(), patch.as_object()) {
+            for (k, v) in p {
+                m.insert(k.clone(), v.clone());
+            }
+        }
+        sqlx::query("UPDATE model_versions SET metrics_json = ? WHERE id = ?")
+            .bind(metrics.to_string())
+            .bind(id)
+            .execute(&self.pool)
+            .await?;
+        Ok(())
+    }
+
+    /// Records the start of a training run; returns its id.
+    pub async fn start_training_run(&self, r: &NewTrainingRun) -> Result<i64, StoreError> {
+        let _guard = self.write_lock.lock().await;
+        let id: i64 = sqlx::query_scalar(
+            "INSERT INTO training_runs (state, started_at_ms, parent_id, upto_interaction, \
+             examples, positives, steps, loss) VALUES ('running', ?, ?, ?, ?, ?, ?, ?) RETURNING id",
+        )
+        .bind(now_ms())
+        .bind(r.parent_id)
+        .bind(r.upto_interaction)
+        .bind(r.examples)
+        .bind(r.positives)
+        .bind(r.steps)
+        .bind(&r.loss)
+        .fetch_one(&self.pool)
+        .await?;
+        Ok(id)
+    }
+
+    /// Records the end of a training run.
+    pub async fn finish_training_run(
+        &self,
+        id: i64,
+        state: RunState,
+        result_id: Option<i64>,
+        metrics: &serde_json::Value,
+        message: Option<&str>,
+    ) -> Result<(), StoreError> {
+        let _guard = self.write_lock.lock().await;
+        sqlx::query(
+            "UPDATE training_runs SET state = ?, finished_at_ms = ?, result_id = ?, \
+             metrics_json = ?, message = ? WHERE id = ?",
+        )
+        .bind(state.as_str())
+        .bind(now_ms())
+        .bind(result_id)
+        .bind(metrics.to_string())
+        .bind(message)
+        .bind(id)
+        .execute(&self.pool)
+        .await?;
+        Ok(())
+    }
+
+    /// Marks runs left `running` by a previous process as failed (called at start-up).
+    pub async fn fail_interrupted_runs(&self) -> Result<u64, StoreError> {
+        let _guard = self.write_lock.lock().await;
+        let done = sqlx::query(
+            "UPDATE training_runs SET state = 'failed', finished_at_ms = ?, \
+             message = 'interrupted: the server stopped during the run' WHERE state = 'running'",
+        )
+        .bind(now_ms())
+        .execute(&self.pool)
+        .await?;
+        Ok(done.rows_affected())
+    }
+
+    /// Training runs, newest first.
+    pub async fn list_training_runs(&self, limit: i64) -> Result<Vec<TrainingRun>, StoreError> {
+        let rows = sqlx::query(&format!(
+            "SELECT {RUN_COLUMNS} FROM training_runs ORDER BY id DESC LIMIT ?"
+        ))
+        .bind(limit)
+        .fetch_all(&self.pool)
+        .await?;
+        rows.iter().map(run_from_row).collect()
+    }
+
+    /// The `upto_interaction` of the latest run that did not fail (0 if none): the scheduler
+    /// counts new labelled interactions from here.
+    pub async fn last_trained_upto(&self) -> Result<i64, StoreError> {
+        let v: Option<i64> = sqlx::query_scalar(
+            "SELECT MAX(upto_interaction) FROM training_runs WHERE state != 'failed'",
+        )
+        .fetch_one(&self.pool)
+        .await?;
+        Ok(v.unwrap_or(0))
+    }
+
+    /// Interactions with at least one label, with id above `after` (and the largest such id).
+    pub async fn labelled_interactions_after(&self, after: i64) -> Result<(i64, i64), StoreError> {
+        let row = sqlx::query(
+            "SELECT COUNT(DISTINCT interaction_id) AS n, MAX(interaction_id) AS upto \
+             FROM labels WHERE interaction_id > ?",
+        )
+        .bind(after)
+        .fetch_one(&self.pool)
+        .await?;
+        let n: i64 = row.try_get("n")?;
+        let upto: Option<i64> = row.try_get("upto")?;
+        Ok((n, upto.unwrap_or(after)))
+    }
+}
