@@ -2,6 +2,9 @@
 
 use clap::{Parser, Subcommand};
 
+mod demo;
+mod report;
+
 /// Learning instance segmentation by interaction.
 #[derive(Debug, Parser)]
 #[command(name = "commonfate", version, about, long_about = None)]
@@ -12,6 +15,9 @@ struct Cli {
 
 #[derive(Debug, Subcommand)]
 enum Command {
+    /// The main job: server + simulated robots, passive pretraining, the active loop with
+    /// retraining, evaluation of every model version, and OUT/report.html.
+    Demo(demo::DemoArgs),
     /// Run the server (interaction store, labeling, dataset API).
     Serve(commonfate_server::cli::ServeArgs),
     /// Export the self-labelled examples of a server data dir as a COCO directory.
@@ -31,15 +37,24 @@ enum Command {
 }
 
 fn main() -> anyhow::Result<()> {
-    tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
-        )
-        .with_writer(std::io::stderr)
-        .init();
     let cli = Cli::parse();
+    // The demo draws progress bars: only warnings interleave with them unless RUST_LOG says.
+    let default = match cli.command {
+        Command::Demo(_) => "warn",
+        _ => "info",
+    };
+    // `serve` installs its own subscriber (text or JSON lines, `--log-json`).
+    if !matches!(cli.command, Command::Serve(_)) {
+        tracing_subscriber::fmt()
+            .with_env_filter(
+                tracing_subscriber::EnvFilter::try_from_default_env()
+                    .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(default)),
+            )
+            .with_writer(std::io::stderr)
+            .init();
+    }
     match cli.command {
+        Command::Demo(args) => demo::run(args),
         Command::Serve(args) => commonfate_server::cli::serve(args),
         Command::Export(args) => commonfate_server::cli::export(args),
         Command::BenchIngest(args) => commonfate_server::bench::run(args),

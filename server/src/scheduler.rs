@@ -185,8 +185,7 @@ impl Scheduler {
             return Ok(StepOutcome::NoPositives);
         }
         let rows = rows[rows.len().saturating_sub(MAX_EXAMPLES)..].to_vec();
-        let interactions: std::collections::HashSet<u64> =
-            rows.iter().map(|r| r.label.interaction_id).collect();
+        let seen = self.store.labelled_interactions_upto(upto).await?;
         let active = self.store.active_model_version().await?;
         let init_dir = active
             .as_ref()
@@ -206,22 +205,14 @@ impl Scheduler {
                 loss: loss.clone(),
             })
             .await?;
-        tracing::info!(run = run_id, examples = rows.len(), interactions = interactions.len(), upto, parent = ?parent_id, "training run started");
+        tracing::info!(run = run_id, examples = rows.len(), interactions = seen, upto, parent = ?parent_id, "training run started");
         let work = self
             .config
             .data
             .join("training")
             .join(format!("run-{run_id}"));
         let outcome = self
-            .train_register(
-                run_id,
-                &rows,
-                &work,
-                init_dir,
-                parent_id,
-                upto,
-                &interactions,
-            )
+            .train_register(run_id, &rows, &work, init_dir, parent_id, upto, seen)
             .await;
         let _ = std::fs::remove_dir_all(&work);
         match outcome {
@@ -271,7 +262,7 @@ impl Scheduler {
         init_dir: Option<PathBuf>,
         parent_id: Option<i64>,
         upto: i64,
-        interactions: &std::collections::HashSet<u64>,
+        seen: i64,
     ) -> anyhow::Result<(RunState, String, serde_json::Value, Option<String>)> {
         // Decode the examples (blocking: PNG decoding of up to MAX_EXAMPLES images).
         let blobs = self.store.blobs().clone();
@@ -368,7 +359,7 @@ impl Scheduler {
                 Registration {
                     source: ModelSource::Training,
                     parent_id,
-                    interactions_seen: Some(interactions.len() as i64),
+                    interactions_seen: Some(seen),
                     data: Some(serde_json::json!({
                         "positives": n_rows,
                         "upto_interaction": upto,

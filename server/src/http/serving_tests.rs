@@ -468,3 +468,143 @@ async fn segment_matches_eval_predictions_on_sim_test_images() {
         "the model proposed nothing: the comparison would be vacuous"
     );
 }
+
+async fn upload_synth(app: &TestApp, seeds: std::ops::Range<u64>) {
+    for seed in seeds {
+        let s = crate::synth::SynthInteraction::generate(seed, 2, 160, 120);
+        let req = Request::post("/interactions")
+            .header(
+                header::CONTENT_TYPE,
+                format!("multipart/form-data; boundary={BOUNDARY}"),
+            )
+            .body(Body::from(multipart_body(&s.parts(), BOUNDARY)))
+            .unwrap();
+        let (status, b, _) = app.send(req).await;
+        assert_eq!(
+            status,
+            StatusCode::CREATED,
+            "{}",
+            String::from_utf8_lossy(&b)
+        );
+    }
+}
+
+fn scheduler(app: &TestApp) -> crate::scheduler::Scheduler {
+    crate::scheduler::Scheduler::new(
+        app.state.store.clone(),
+        app.state.registry.clone(),
+        app.state.config.clone(),
+    )
+}
+
+fn fast_training(c: &mut crate::config::ServerConfig) {
+    c.update_interval = 3;
+    c.train_steps = 2;
+    c.train_batch = 4;
+    c.train_preset = "tiny".into();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn scheduler_trains_from_scratch_then_fine_tunes_and_swaps() {
+    use crate::scheduler::StepOutcome;
+    use crate::store::RunState;
+    let app = TestApp::new(fast_training).await;
+    let s = scheduler(&app);
+    assert_eq!(s.step().await.unwrap(), StepOutcome::NotDue { pending: 0 });
+    upload_synth(&app, 1..3).await;
+    assert_eq!(s.step().await.unwrap(), StepOutcome::NotDue { pending: 2 });
+    upload_synth(&app, 3..4).await;
+    // Due: no active model yet, so it trains the tiny preset from scratch and serves it.
+    let StepOutcome::Ran { state, version, .. } = s.step().await.unwrap() else {
+        panic!("a run was due")
+    };
+    assert_eq!(
+        (state, version.as_deref()),
+        (RunState::Succeeded, Some("v1"))
+    );
+    assert_eq!(app.state.engine.active_version().as_deref(), Some("v1"));
+    let v1 = app.state.store.get_model_version(1).await.unwrap().unwrap();
+    assert_eq!(
+        (v1.parent.as_deref(), v1.interactions_seen),
+        (None, Some(3))
+    );
+    assert_eq!(s.step().await.unwrap(), StepOutcome::NotDue { pending: 0 });
+
+    // Three more: fine-tuned from v1, swapped in, answers name it.
+    upload_synth(&app, 4..7).await;
+    let StepOutcome::Ran { state, version, .. } = s.step().await.unwrap() else {
+        panic!("a run was due")
+    };
+    assert_eq!(
+        (state, version.as_deref()),
+        (RunState::Succeeded, Some("v2"))
+    );
+    let v2 = app.state.store.get_model_version(2).await.unwrap().unwrap();
+    assert_eq!(
+        (v2.parent.as_deref(), v2.interactions_seen),
+        (Some("v1"), Some(6))
+    );
+    assert!(v2.metrics["train_seconds"].as_f64().unwrap() > 0.0);
+    let (_, r, _) = segment(&app, "", "image/png", scene_png(64, 48)).await;
+    assert_eq!(r["model_version"], "v2");
+
+    let (status, b, _) = app.get("/training").await;
+    assert_eq!(status, StatusCode::OK);
+    let t: Value = serde_json::from_slice(&b).unwrap();
+    assert_eq!(t["update_interval"], 3);
+    assert_eq!(t["pending"], 0);
+    let runs = t["runs"].as_array().unwrap();
+    assert_eq!(runs.len(), 2);
+    assert_eq!(runs[0]["state"], "succeeded");
+    assert_eq!(runs[0]["result"], "v2");
+    assert_eq!(runs[0]["parent"], "v1");
+    assert_eq!(runs[0]["upto_interaction"], 6);
+    assert_eq!(
+        app.get("/training?limit=0").await.0,
+        StatusCode::BAD_REQUEST
+    );
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn scheduler_keeps_the_old_model_when_validation_ap_drops() {
+    use crate::scheduler::StepOutcome;
+    use crate::store::RunState;
+    use commonfate_worker::sim::dataset::{DatasetSpec, Preset, write_dataset};
+    let data = tempfile::tempdir().unwrap();
+    let coco = data.path().join("val");
+    let spec = DatasetSpec {
+        count: 2,
+        ..DatasetSpec::preset(Preset::Val, 5)
+    };
+    write_dataset(&spec, &coco, false, 1, &|| {}).unwrap();
+    let (app, _m) = with_model(|c| {
+        fast_training(c);
+        c.validation_coco = Some(coco.clone());
+        // Any drop at all rejects: a negative margin makes even an equal AP a "drop".
+        c.max_ap_drop = -1.0;
+    })
+    .await;
+    upload_synth(&app, 1..4).await;
+    let StepOutcome::Ran { state, version, .. } = scheduler(&app).step().await.unwrap() else {
+        panic!("a run was due")
+    };
+    assert_eq!(
+        (state, version.as_deref()),
+        (RunState::Rejected, Some("v2"))
+    );
+    assert_eq!(app.state.engine.active_version().as_deref(), Some("v1"));
+    let runs = app.state.store.list_training_runs(10).await.unwrap();
+    assert!(
+        runs[0]
+            .message
+            .as_deref()
+            .unwrap()
+            .contains("validation AP@0.5")
+    );
+    assert!(runs[0].metrics["validation_ap50"].is_number());
+    // A rejected run still counts: the next one waits for new interactions.
+    assert_eq!(
+        scheduler(&app).step().await.unwrap(),
+        StepOutcome::NotDue { pending: 0 }
+    );
+}

@@ -584,6 +584,47 @@ impl Store {
         Ok(n as u64)
     }
 
+    /// Labels by outcome: `(positive, negative)`, optionally of one camera.
+    pub async fn label_outcomes(&self, camera: Option<u32>) -> Result<(u64, u64), StoreError> {
+        let row = sqlx::query(
+            "SELECT COALESCE(SUM(outcome = 'positive'), 0) AS p, \
+             COALESCE(SUM(outcome = 'negative'), 0) AS n \
+             FROM labels WHERE (?1 IS NULL OR camera = ?1)",
+        )
+        .bind(camera.map(i64::from))
+        .fetch_one(&self.pool)
+        .await?;
+        let p: i64 = row.try_get("p")?;
+        let n: i64 = row.try_get("n")?;
+        Ok((p as u64, n as u64))
+    }
+
+    /// Per model version acted on (`None`: random exploration): interactions, and how many
+    /// of them had a positive pick label on `camera` (the robot grasped an object).
+    pub async fn pick_success_by_version(
+        &self,
+        camera: u32,
+    ) -> Result<Vec<(Option<String>, u64, u64)>, StoreError> {
+        let rows = sqlx::query(
+            "SELECT i.model_version AS v, COUNT(*) AS n, \
+             COALESCE(SUM(l.outcome = 'positive'), 0) AS p \
+             FROM interactions i LEFT JOIN labels l \
+             ON l.interaction_id = i.id AND l.camera = ? AND l.kind = 'pick' \
+             GROUP BY i.model_version ORDER BY MIN(i.id)",
+        )
+        .bind(i64::from(camera))
+        .fetch_all(&self.pool)
+        .await?;
+        rows.iter()
+            .map(|r| {
+                let v: Option<String> = r.try_get("v")?;
+                let n: i64 = r.try_get("n")?;
+                let p: i64 = r.try_get("p")?;
+                Ok((v, n as u64, p as u64))
+            })
+            .collect()
+    }
+
     /// Every blob name referenced by a row (images and masks), for integrity checks.
     pub async fn referenced_blobs(&self) -> Result<Vec<String>, StoreError> {
         let rows: Vec<String> = sqlx::query_scalar(

@@ -440,6 +440,17 @@ impl Store {
         Ok(v.unwrap_or(0))
     }
 
+    /// Interactions with at least one label and an id up to `upto`.
+    pub async fn labelled_interactions_upto(&self, upto: i64) -> Result<i64, StoreError> {
+        let n: i64 = sqlx::query_scalar(
+            "SELECT COUNT(DISTINCT interaction_id) FROM labels WHERE interaction_id <= ?",
+        )
+        .bind(upto)
+        .fetch_one(&self.pool)
+        .await?;
+        Ok(n)
+    }
+
     /// Interactions with at least one label, with id above `after` (and the largest such id).
     pub async fn labelled_interactions_after(&self, after: i64) -> Result<(i64, i64), StoreError> {
         let row = sqlx::query(

@@ -33,6 +33,33 @@ pub enum SimCommand {
     Picks(PicksArgs),
     /// Time rendering (ms per camera frame) and PNG encoding.
     Bench(BenchArgs),
+    /// Record passive pretraining data: objects moved by someone else, labelled by frame
+    /// difference over the whole frame (connected components), as a COCO set for
+    /// `commonfate train --coco`.
+    Passive(PassiveArgs),
+}
+
+/// `sim passive`.
+#[derive(Debug, Args)]
+pub struct PassiveArgs {
+    /// Before/after pairs to record (one image each).
+    #[arg(long, default_value_t = 300)]
+    pub count: usize,
+    /// Seed.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Output COCO directory (must not exist).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Cameras used in turn.
+    #[arg(long, default_value_t = NUM_CAMERAS)]
+    pub cameras: usize,
+    /// A pixel moved when a channel changed by more than this (0..255).
+    #[arg(long, default_value_t = 40)]
+    pub threshold: u8,
+    /// Smallest motion component kept, pixels.
+    #[arg(long, default_value_t = 150)]
+    pub min_area: u64,
 }
 
 /// `sim dataset`.
@@ -157,6 +184,33 @@ pub fn run(args: SimArgs) -> Result<()> {
             Ok(())
         }
         SimCommand::Picks(a) => picks(a),
+        SimCommand::Passive(a) => {
+            let spec = super::passive::PassiveSpec {
+                count: a.count,
+                seed: a.seed,
+                cameras: a.cameras,
+                threshold: a.threshold,
+                min_area: a.min_area,
+                ..super::passive::PassiveSpec::default()
+            };
+            let bar = ProgressBar::new(a.count as u64);
+            bar.set_style(
+                ProgressStyle::with_template(
+                    "{bar:30} {pos}/{len} passive pairs [{elapsed_precise}]",
+                )
+                .context("progress bar template")?,
+            );
+            let s = super::passive::record_passive(&spec, &a.out, &|n| bar.set_position(n as u64))?;
+            bar.finish();
+            eprintln!(
+                "wrote {}: {} images, {} motion components, {} pairs with nothing moved",
+                a.out.display(),
+                s.images,
+                s.annotations,
+                s.empty
+            );
+            Ok(())
+        }
         SimCommand::Bench(a) => {
             let b = render_bench(a.frames, a.seed);
             println!("camera  ms/frame (capture: render + light + noise)");

@@ -41,6 +41,7 @@ pub mod cli;
 pub mod corrupt;
 pub mod dataset;
 pub mod objects;
+pub mod passive;
 pub mod physics;
 pub mod preview;
 mod render;

@@ -1,0 +1,537 @@
+//! `commonfate demo`: the whole idea on one machine. A server (embedded SQLite in
+//! `OUT/data`) and K simulated robots; passive pretraining first; then the active loop —
+//! the robots act on the model's hypotheses, the server labels what moved and retrains every
+//! `--update-interval` interactions — while each new model version is evaluated on the sim
+//! validation and test splits (objects and backgrounds never seen in training). Writes
+//! `OUT/report.json` and `OUT/report.html` with plots.
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use anyhow::Context;
+use clap::Args;
+use commonfate_model::eval::EvalReport;
+use commonfate_model::proposals::{ProposalEngine, ProposalOptions};
+use commonfate_model::runtime::RuntimeOptions;
+use commonfate_proto::coco::{CocoDataset, CocoResult};
+use commonfate_server::config::ServerConfig;
+use commonfate_server::startup::Application;
+use commonfate_worker::client::{Client, ClientConfig};
+use commonfate_worker::daemon::{Daemon, DaemonConfig};
+use commonfate_worker::robot::SimRobot;
+use commonfate_worker::sim::WorldConfig;
+use commonfate_worker::sim::dataset::{DatasetSpec, Preset, write_dataset};
+use commonfate_worker::sim::passive::{PassiveSpec, record_passive};
+use commonfate_worker::spool::Spool;
+use indicatif::{MultiProgress, ProgressBar, ProgressStyle};
+use serde::Serialize;
+
+use crate::report;
+
+/// Run the whole loop on the simulated robot and write a report.
+#[derive(Debug, Clone, Args)]
+pub struct DemoArgs {
+    /// Interactions in all, shared by the workers.
+    #[arg(long, default_value_t = 300)]
+    pub interactions: u64,
+    /// Simulated robots working at once.
+    #[arg(long, default_value_t = 2)]
+    pub workers: usize,
+    /// Output directory (server data, evaluation sets, models, report).
+    #[arg(long, default_value = "commonfate-demo")]
+    pub out: PathBuf,
+    /// Replace --out if it exists.
+    #[arg(long)]
+    pub force: bool,
+    /// Passive pretraining pairs before the robots start (0 = start from an untrained model).
+    #[arg(long, default_value_t = 200)]
+    pub passive: usize,
+    /// Training steps of passive pretraining.
+    #[arg(long, default_value_t = 200)]
+    pub passive_steps: usize,
+    /// Retrain every this many new interactions.
+    #[arg(long, default_value_t = 100)]
+    pub update_interval: u64,
+    /// Training steps of each retraining.
+    #[arg(long, default_value_t = 150)]
+    pub train_steps: usize,
+    /// Mask loss: rsl (robust set loss) or ce.
+    #[arg(long, default_value = "rsl")]
+    pub loss: String,
+    /// Network preset (fast, paper, tiny).
+    #[arg(long, default_value = "fast")]
+    pub preset: String,
+    /// Test-split images each model version is evaluated on (test objects, test backgrounds).
+    #[arg(long, default_value_t = 40)]
+    pub test_images: usize,
+    /// Validation-split images each model version is evaluated on.
+    #[arg(long, default_value_t = 30)]
+    pub val_images: usize,
+    /// Seed of the world, the robots and training.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+}
+
+/// One evaluated model version.
+#[derive(Debug, Clone, Serialize)]
+pub struct VersionPoint {
+    /// `v<N>`.
+    pub version: String,
+    /// Interactions stored when it was registered (0 for the pretrained model).
+    pub interactions: u64,
+    /// Seconds since the demo started.
+    pub at_s: f64,
+    /// Test split: AP@0.3, AP@0.5, recall at precision ≥ 0.5 (IoU 0.5).
+    pub test: SplitScore,
+    /// Validation split.
+    pub val: SplitScore,
+}
+
+/// Scores on one split.
+#[derive(Debug, Clone, Serialize)]
+pub struct SplitScore {
+    /// AP@0.3 (COCO 101-point).
+    pub ap30: f64,
+    /// AP@0.5.
+    pub ap50: f64,
+    /// Recall of ground-truth objects at precision ≥ 0.5 (IoU 0.5).
+    pub recall_at_p50: f64,
+    /// Images.
+    pub images: usize,
+}
+
+/// Pick success of the interactions acted on one version.
+#[derive(Debug, Clone, Serialize)]
+pub struct PickRate {
+    /// Version acted on (`None`: random exploration).
+    pub version: Option<String>,
+    /// Interactions.
+    pub interactions: u64,
+    /// With a positive pick label on camera 0.
+    pub positive: u64,
+}
+
+/// `report.json`.
+#[derive(Debug, Clone, Serialize)]
+pub struct DemoReport {
+    /// The arguments.
+    pub args: serde_json::Value,
+    /// Seconds the demo took.
+    pub seconds: f64,
+    /// Interactions stored.
+    pub interactions: u64,
+    /// Labels by outcome (all cameras).
+    pub positive_labels: u64,
+    /// Negative labels.
+    pub negative_labels: u64,
+    /// Every evaluated version, in order.
+    pub versions: Vec<VersionPoint>,
+    /// Pick success per version acted on.
+    pub pick_rates: Vec<PickRate>,
+    /// Training runs as `GET /training` lists them.
+    pub training: serde_json::Value,
+    /// Machine description.
+    pub machine: String,
+}
+
+struct Evaluator {
+    test_dir: PathBuf,
+    test: CocoDataset,
+    val_dir: PathBuf,
+    val: CocoDataset,
+}
+
+/// What evaluating one model gives: scores and the test detections and report (for plots).
+pub struct Evaluated {
+    /// Test scores.
+    pub test: SplitScore,
+    /// Validation scores.
+    pub val: SplitScore,
+    /// Full test report.
+    pub test_report: EvalReport,
+    /// Test detections.
+    pub test_detections: Vec<CocoResult>,
+}
+
+fn score(r: &EvalReport) -> SplitScore {
+    let recall = r
+        .thresholds
+        .iter()
+        .find(|t| (t.iou_thr - 0.5).abs() < 1e-9)
+        .map(|t| t.pr.recall_at_precision(0.5))
+        .unwrap_or(0.0);
+    SplitScore {
+        ap30: r.ap30,
+        ap50: r.ap50,
+        recall_at_p50: recall,
+        images: r.images,
+    }
+}
+
+impl Evaluator {
+    fn evaluate(&self, model_dir: &Path) -> anyhow::Result<Evaluated> {
+        let engine = ProposalEngine::load(model_dir, &RuntimeOptions { threads: 2 })
+            .with_context(|| format!("loading {}", model_dir.display()))?;
+        let bar = ProgressBar::hidden();
+        let opts = ProposalOptions::default();
+        let t = commonfate_model::eval_cli::evaluate_dir(
+            &engine,
+            &self.test_dir,
+            &self.test,
+            &opts,
+            &bar,
+        )?;
+        let v = commonfate_model::eval_cli::evaluate_dir(
+            &engine,
+            &self.val_dir,
+            &self.val,
+            &opts,
+            &bar,
+        )?;
+        Ok(Evaluated {
+            test: score(&t.report),
+            val: score(&v.report),
+            test_report: t.report,
+            test_detections: t.detections,
+        })
+    }
+}
+
+fn style(template: &str) -> anyhow::Result<ProgressStyle> {
+    ProgressStyle::with_template(template).context("progress bar template")
+}
+
+fn machine() -> String {
+    let cores = std::thread::available_parallelism()
+        .map(|n| n.get())
+        .unwrap_or(1);
+    let mem = std::fs::read_to_string("/proc/meminfo")
+        .ok()
+        .and_then(|m| {
+            m.lines()
+                .find(|l| l.starts_with("MemTotal:"))
+                .and_then(|l| l.split_whitespace().nth(1))
+                .and_then(|kb| kb.parse::<f64>().ok())
+        })
+        .map(|kb| format!(", {:.0} GiB", kb / 1024.0 / 1024.0))
+        .unwrap_or_default();
+    format!("{cores} cores{mem}, {}", std::env::consts::ARCH)
+}
+
+/// Runs the demo.
+pub fn run(args: DemoArgs) -> anyhow::Result<()> {
+    let started = Instant::now();
+    if args.workers == 0 || args.interactions == 0 {
+        anyhow::bail!("--workers and --interactions must be positive");
+    }
+    if args.out.exists() {
+        if !args.force {
+            anyhow::bail!(
+                "{} exists: pass --force to replace it, or choose another --out",
+                args.out.display()
+            );
+        }
+        std::fs::remove_dir_all(&args.out)
+            .with_context(|| format!("removing {}", args.out.display()))?;
+    }
+    let sets = args.out.join("sets");
+    std::fs::create_dir_all(&sets).with_context(|| format!("creating {}", sets.display()))?;
+    let multi = MultiProgress::new();
+    let status = multi.add(ProgressBar::new_spinner());
+    status.set_style(style("{spinner} [{elapsed_precise}] {msg}")?);
+    status.enable_steady_tick(Duration::from_millis(200));
+
+    // 1. Evaluation sets: never-seen objects and backgrounds.
+    status.set_message("rendering the sim validation and test splits");
+    let test_dir = sets.join("test");
+    let val_dir = sets.join("val");
+    let test_spec = DatasetSpec {
+        count: args.test_images,
+        ..DatasetSpec::preset(Preset::Test, args.seed)
+    };
+    let val_spec = DatasetSpec {
+        count: args.val_images,
+        ..DatasetSpec::preset(Preset::Val, args.seed)
+    };
+    write_dataset(&test_spec, &test_dir, false, 2, &|| {})?;
+    write_dataset(&val_spec, &val_dir, false, 2, &|| {})?;
+    let evaluator = Evaluator {
+        test: CocoDataset::load(&test_dir)?,
+        test_dir,
+        val: CocoDataset::load(&val_dir)?,
+        val_dir,
+    };
+
+    // 2. Passive pretraining (or an untrained start).
+    let model0 = args.out.join("models").join("pretrained");
+    std::fs::create_dir_all(args.out.join("models"))?;
+    let net_cfg = commonfate_model::config::NetConfig::preset(&args.preset)?;
+    if args.passive > 0 {
+        status.set_message(format!("recording {} passive pairs", args.passive));
+        let passive_dir = sets.join("passive");
+        let s = record_passive(
+            &PassiveSpec {
+                count: args.passive,
+                seed: args.seed,
+                ..PassiveSpec::default()
+            },
+            &passive_dir,
+            &|n| status.set_message(format!("recording passive pairs {n}/{}", args.passive)),
+        )?;
+        let set = commonfate_model::data::DataSource::Coco { dir: passive_dir }.load()?;
+        let cfg = commonfate_model::train::TrainConfig {
+            steps: args.passive_steps,
+            loss: loss(&args.loss)?,
+            seed: args.seed,
+            ..commonfate_model::train::TrainConfig::default()
+        };
+        let bar = multi.add(ProgressBar::new(args.passive_steps as u64));
+        bar.set_style(style(
+            "passive pretraining {bar:30} {pos}/{len} [{elapsed_precise} ETA {eta}] {msg}",
+        )?);
+        status.set_message(format!(
+            "passive pretraining on {} images, {} motion masks",
+            s.images, s.annotations
+        ));
+        commonfate_model::train::train(
+            &net_cfg,
+            &cfg,
+            Arc::new(set),
+            &model0,
+            &commonfate_model::train::RunOptions::default(),
+            &mut |e| {
+                bar.set_position(e.step as u64);
+                bar.set_message(format!("loss {:.3}", e.loss));
+            },
+        )?;
+        bar.finish_and_clear();
+    } else {
+        commonfate_model::train::write_untrained(&model0, &net_cfg, args.seed)?;
+    }
+
+    // 3. The server with the scheduler, serving the pretrained model.
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .context("starting the async runtime")?;
+    let data = args.out.join("data");
+    let mut cfg = ServerConfig::for_tests(&data);
+    cfg.model = Some(model0.clone());
+    cfg.update_interval = args.update_interval;
+    cfg.train_steps = args.train_steps;
+    cfg.train_loss = args.loss.clone();
+    cfg.train_preset = args.preset.clone();
+    cfg.request_timeout_secs = 600;
+    let app = rt.block_on(Application::build(cfg))?;
+    let url = format!("http://{}", app.addr());
+    let state = app.state().clone();
+    let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
+    let server = rt.spawn(app.run_until(async {
+        let _ = stop_rx.await;
+    }));
+
+    // 4. The robots.
+    let per = args.interactions.div_ceil(args.workers as u64);
+    let mut workers = Vec::new();
+    for k in 0..args.workers {
+        let n = per.min(args.interactions - per * k as u64);
+        let (url, spool_dir) = (url.clone(), args.out.join(format!("spool-{k}")));
+        let seed = args.seed * 1000 + k as u64;
+        workers.push(std::thread::spawn(move || -> anyhow::Result<()> {
+            let robot = SimRobot::new(format!("sim-{k}"), WorldConfig::default(), seed, 4)?;
+            let client = Client::new(ClientConfig::new(url, None));
+            let spool = Spool::open(&spool_dir)?;
+            let config = DaemonConfig {
+                interactions: Some(n),
+                seed,
+                ..DaemonConfig::default()
+            };
+            let mut d = Daemon::new(robot, client, spool, config)?;
+            d.preflight(Duration::from_secs(30))?;
+            d.run(
+                Duration::from_millis(200),
+                Duration::from_secs(10),
+                |_, _| {},
+            )?;
+            Ok(())
+        }));
+    }
+
+    // 5. Watch: evaluate each new version as it appears.
+    let bar = multi.add(ProgressBar::new(args.interactions));
+    bar.set_style(style(
+        "interactions {bar:30} {pos}/{len} [{elapsed_precise}] {msg}",
+    )?);
+    let mut points: Vec<VersionPoint> = Vec::new();
+    let mut evaluated: Vec<(String, Evaluated)> = Vec::new();
+    let registry = state.registry.clone();
+    let store = state.store.clone();
+    let mut done_at: Option<Instant> = None;
+    loop {
+        let n = rt.block_on(store.count_interactions())?;
+        let (pos, neg) = rt.block_on(store.label_outcomes(Some(0)))?;
+        bar.set_position(n);
+        let versions = rt.block_on(store.list_model_versions())?;
+        let mut pending: Vec<_> = versions
+            .iter()
+            .filter(|v| !points.iter().any(|p| p.version == v.version))
+            .cloned()
+            .collect();
+        pending.sort_by_key(|v| v.id);
+        let latest = points
+            .last()
+            .map(|p| format!("{} AP@0.5 test {:.3}", p.version, p.test.ap50))
+            .unwrap_or_else(|| "-".into());
+        let rate = if pos + neg > 0 {
+            pos as f64 / (pos + neg) as f64
+        } else {
+            0.0
+        };
+        let training = if rt
+            .block_on(store.list_training_runs(1))?
+            .first()
+            .is_some_and(|r| r.state == commonfate_server::store::RunState::Running)
+        {
+            ", training"
+        } else {
+            ""
+        };
+        bar.set_message(format!(
+            "serving {} · positive picks {:.0}% · latest {latest}{training}",
+            state.engine.active_version().unwrap_or_else(|| "-".into()),
+            rate * 100.0,
+        ));
+        if let Some(v) = pending.first() {
+            status.set_message(format!(
+                "evaluating {} on the val and test splits",
+                v.version
+            ));
+            let ev = evaluator.evaluate(&registry.version_dir(v))?;
+            let seen = match v.source {
+                commonfate_server::store::ModelSource::Cli => 0,
+                _ => v.interactions_seen.unwrap_or(0) as u64,
+            };
+            rt.block_on(
+                store.merge_model_metrics(
+                    v.id,
+                    &serde_json::json!({"test": ev.test, "val": ev.val}),
+                ),
+            )?;
+            points.push(VersionPoint {
+                version: v.version.clone(),
+                interactions: seen,
+                at_s: started.elapsed().as_secs_f64(),
+                test: ev.test.clone(),
+                val: ev.val.clone(),
+            });
+            status.set_message(format!(
+                "{}: test AP@0.3 {:.3} AP@0.5 {:.3}, val AP@0.5 {:.3}",
+                v.version, ev.test.ap30, ev.test.ap50, ev.val.ap50
+            ));
+            evaluated.push((v.version.clone(), ev));
+            continue;
+        }
+        let workers_done = workers.iter().all(|w| w.is_finished());
+        if workers_done && done_at.is_none() {
+            done_at = Some(Instant::now());
+            status.set_message("robots done; waiting for the last training run");
+        }
+        if let Some(t) = done_at {
+            // The scheduler polls every 2 s: done when no run is going and none is due.
+            if t.elapsed() > Duration::from_secs(3)
+                && training_settled(&rt, &store, args.update_interval)?
+            {
+                break;
+            }
+        }
+        std::thread::sleep(Duration::from_millis(500));
+    }
+    bar.finish();
+    for w in workers {
+        w.join()
+            .map_err(|_| anyhow::anyhow!("a worker thread panicked"))??;
+    }
+    let n = rt.block_on(store.count_interactions())?;
+    let (pos, neg) = rt.block_on(store.label_outcomes(None))?;
+    let pick_rates = rt
+        .block_on(store.pick_success_by_version(0))?
+        .into_iter()
+        .map(|(version, interactions, positive)| PickRate {
+            version,
+            interactions,
+            positive,
+        })
+        .collect();
+    let training = serde_json::to_value(rt.block_on(store.list_training_runs(1000))?)?;
+    let _ = stop_tx.send(());
+    rt.block_on(server).context("server task")??;
+
+    let report = DemoReport {
+        args: serde_json::json!({
+            "interactions": args.interactions, "workers": args.workers,
+            "passive": args.passive, "passive_steps": args.passive_steps,
+            "update_interval": args.update_interval, "train_steps": args.train_steps,
+            "loss": args.loss, "preset": args.preset, "test_images": args.test_images,
+            "val_images": args.val_images, "seed": args.seed,
+        }),
+        seconds: started.elapsed().as_secs_f64(),
+        interactions: n,
+        positive_labels: pos,
+        negative_labels: neg,
+        versions: points,
+        pick_rates,
+        training,
+        machine: machine(),
+    };
+    status.set_message("writing the report");
+    report::write(
+        &args.out,
+        &report,
+        &evaluated,
+        &evaluator.test_dir,
+        &evaluator.test,
+    )?;
+    status.finish_and_clear();
+    let first = report.versions.first();
+    let last = report.versions.last();
+    eprintln!(
+        "demo finished in {:.0} s: {} interactions, {} model versions",
+        report.seconds,
+        report.interactions,
+        report.versions.len()
+    );
+    if let (Some(a), Some(b)) = (first, last) {
+        eprintln!(
+            "test split (unseen objects and backgrounds): AP@0.5 {:.3} ({}) -> {:.3} ({}), AP@0.3 {:.3} -> {:.3}",
+            a.test.ap50, a.version, b.test.ap50, b.version, a.test.ap30, b.test.ap30
+        );
+    }
+    eprintln!("report: {}", args.out.join("report.html").display());
+    Ok(())
+}
+
+/// No training run in progress and fewer than `interval` labelled interactions waiting.
+fn training_settled(
+    rt: &tokio::runtime::Runtime,
+    store: &commonfate_server::store::Store,
+    interval: u64,
+) -> anyhow::Result<bool> {
+    let runs = rt.block_on(store.list_training_runs(1))?;
+    let running = runs
+        .first()
+        .is_some_and(|r| r.state == commonfate_server::store::RunState::Running);
+    let upto = rt.block_on(store.last_trained_upto())?;
+    let (pending, _) = rt.block_on(store.labelled_interactions_after(upto))?;
+    Ok(!running && (interval == 0 || (pending as u64) < interval))
+}
+
+fn loss(name: &str) -> anyhow::Result<commonfate_model::loss::MaskLoss> {
+    use commonfate_model::loss::{MaskLoss, RslParams};
+    match name {
+        "rsl" => Ok(MaskLoss::Rsl(RslParams::default())),
+        "ce" => Ok(MaskLoss::Ce),
+        other => anyhow::bail!("--loss must be rsl or ce, not {other:?}"),
+    }
+}
