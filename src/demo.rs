@@ -71,6 +71,11 @@ pub struct DemoArgs {
     /// Seed of the world, the robots and training.
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
+    /// Keep the robots working while the server retrains (as on a real deployment) instead
+    /// of pausing them after every --update-interval interactions. On 2 cores the sim robots
+    /// then finish long before the first retraining does.
+    #[arg(long)]
+    pub no_pause: bool,
 }
 
 /// One evaluated model version.
@@ -332,34 +337,61 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
         let _ = stop_rx.await;
     }));
 
-    // 4. The robots.
-    let per = args.interactions.div_ceil(args.workers as u64);
+    // 4. The robots, in rounds: each round is `--update-interval` interactions; then the
+    // robots wait while the server retrains on them and the new version is evaluated
+    // (the paper's Algorithm 1). With --no-pause they never wait.
+    let round = if args.no_pause || args.update_interval == 0 {
+        args.interactions
+    } else {
+        args.update_interval
+    };
+    let (done_tx, done_rx) = std::sync::mpsc::channel::<anyhow::Result<()>>();
+    let mut quotas = Vec::new();
     let mut workers = Vec::new();
     for k in 0..args.workers {
-        let n = per.min(args.interactions - per * k as u64);
-        let (url, spool_dir) = (url.clone(), args.out.join(format!("spool-{k}")));
+        let (quota_tx, quota_rx) = std::sync::mpsc::channel::<u64>();
+        quotas.push(quota_tx);
+        let (url, spool_dir, done) = (
+            url.clone(),
+            args.out.join(format!("spool-{k}")),
+            done_tx.clone(),
+        );
         let seed = args.seed * 1000 + k as u64;
         workers.push(std::thread::spawn(move || -> anyhow::Result<()> {
             let robot = SimRobot::new(format!("sim-{k}"), WorldConfig::default(), seed, 4)?;
             let client = Client::new(ClientConfig::new(url, None));
             let spool = Spool::open(&spool_dir)?;
             let config = DaemonConfig {
-                interactions: Some(n),
+                interactions: Some(0),
                 seed,
                 ..DaemonConfig::default()
             };
             let mut d = Daemon::new(robot, client, spool, config)?;
             d.preflight(Duration::from_secs(30))?;
-            d.run(
-                Duration::from_millis(200),
-                Duration::from_secs(10),
-                |_, _| {},
-            )?;
+            // Each message raises this robot's total; the round ends when it is reached
+            // and uploaded.
+            for total in quota_rx {
+                d.set_quota(Some(total));
+                let r = d
+                    .run(
+                        Duration::from_millis(200),
+                        Duration::from_secs(10),
+                        |_, _| {},
+                    )
+                    .map(|_| ())
+                    .map_err(anyhow::Error::from);
+                let failed = r.is_err();
+                let _ = done.send(r);
+                if failed {
+                    break;
+                }
+            }
             Ok(())
         }));
     }
+    drop(done_tx);
 
-    // 5. Watch: evaluate each new version as it appears.
+    // 5. Rounds; every new version is evaluated as it appears.
     let bar = multi.add(ProgressBar::new(args.interactions));
     bar.set_style(style(
         "interactions {bar:30} {pos}/{len} [{elapsed_precise}] {msg}",
@@ -368,47 +400,26 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
     let mut evaluated: Vec<(String, Evaluated)> = Vec::new();
     let registry = state.registry.clone();
     let store = state.store.clone();
-    let mut done_at: Option<Instant> = None;
+    let share = |total: u64, k: usize| -> u64 {
+        let n = args.workers as u64;
+        total / n + u64::from((k as u64) < total % n)
+    };
+    let mut target = 0u64;
     loop {
-        let n = rt.block_on(store.count_interactions())?;
-        let (pos, neg) = rt.block_on(store.label_outcomes(Some(0)))?;
-        bar.set_position(n);
+        // Evaluate what is new first (the pretrained model before the first round).
         let versions = rt.block_on(store.list_model_versions())?;
-        let mut pending: Vec<_> = versions
+        let mut fresh: Vec<_> = versions
             .iter()
             .filter(|v| !points.iter().any(|p| p.version == v.version))
             .cloned()
             .collect();
-        pending.sort_by_key(|v| v.id);
-        let latest = points
-            .last()
-            .map(|p| format!("{} AP@0.5 test {:.3}", p.version, p.test.ap50))
-            .unwrap_or_else(|| "-".into());
-        let rate = if pos + neg > 0 {
-            pos as f64 / (pos + neg) as f64
-        } else {
-            0.0
-        };
-        let training = if rt
-            .block_on(store.list_training_runs(1))?
-            .first()
-            .is_some_and(|r| r.state == commonfate_server::store::RunState::Running)
-        {
-            ", training"
-        } else {
-            ""
-        };
-        bar.set_message(format!(
-            "serving {} · positive picks {:.0}% · latest {latest}{training}",
-            state.engine.active_version().unwrap_or_else(|| "-".into()),
-            rate * 100.0,
-        ));
-        if let Some(v) = pending.first() {
+        fresh.sort_by_key(|v| v.id);
+        for v in fresh {
             status.set_message(format!(
                 "evaluating {} on the val and test splits",
                 v.version
             ));
-            let ev = evaluator.evaluate(&registry.version_dir(v))?;
+            let ev = evaluator.evaluate(&registry.version_dir(&v))?;
             let seen = match v.source {
                 commonfate_server::store::ModelSource::Cli => 0,
                 _ => v.interactions_seen.unwrap_or(0) as u64,
@@ -426,29 +437,61 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
                 test: ev.test.clone(),
                 val: ev.val.clone(),
             });
-            status.set_message(format!(
-                "{}: test AP@0.3 {:.3} AP@0.5 {:.3}, val AP@0.5 {:.3}",
-                v.version, ev.test.ap30, ev.test.ap50, ev.val.ap50
-            ));
             evaluated.push((v.version.clone(), ev));
-            continue;
         }
-        let workers_done = workers.iter().all(|w| w.is_finished());
-        if workers_done && done_at.is_none() {
-            done_at = Some(Instant::now());
-            status.set_message("robots done; waiting for the last training run");
+        let latest = points
+            .last()
+            .map(|p| {
+                format!(
+                    "{} test AP@0.5 {:.3} AP@0.3 {:.3}",
+                    p.version, p.test.ap50, p.test.ap30
+                )
+            })
+            .unwrap_or_else(|| "-".into());
+        if target >= args.interactions {
+            break;
         }
-        if let Some(t) = done_at {
-            // The scheduler polls every 2 s: done when no run is going and none is due.
-            if t.elapsed() > Duration::from_secs(3)
-                && training_settled(&rt, &store, args.update_interval)?
-            {
-                break;
+        // The next round.
+        target = (target + round).min(args.interactions);
+        status.set_message(format!("robots working; latest {latest}"));
+        for (k, q) in quotas.iter().enumerate() {
+            q.send(share(target, k))
+                .map_err(|_| anyhow::anyhow!("worker {k} stopped"))?;
+        }
+        let mut finished = 0;
+        while finished < args.workers {
+            match done_rx.recv_timeout(Duration::from_millis(500)) {
+                Ok(r) => {
+                    r.context("a simulated robot failed")?;
+                    finished += 1;
+                }
+                Err(std::sync::mpsc::RecvTimeoutError::Timeout) => {}
+                Err(std::sync::mpsc::RecvTimeoutError::Disconnected) => {
+                    anyhow::bail!("the simulated robots stopped")
+                }
             }
+            let n = rt.block_on(store.count_interactions())?;
+            let (pos, neg) = rt.block_on(store.label_outcomes(Some(0)))?;
+            bar.set_position(n);
+            bar.set_message(format!(
+                "serving {} · positive labels (camera 0) {:.0}%",
+                state.engine.active_version().unwrap_or_else(|| "-".into()),
+                100.0 * pos as f64 / (pos + neg).max(1) as f64,
+            ));
         }
-        std::thread::sleep(Duration::from_millis(500));
+        // Let the scheduler train on the round (it is woken by every upload).
+        status.set_message(format!(
+            "retraining on {target} interactions; latest {latest}"
+        ));
+        let t = Instant::now();
+        while !(t.elapsed() > Duration::from_secs(1)
+            && training_settled(&rt, &store, args.update_interval)?)
+        {
+            std::thread::sleep(Duration::from_millis(300));
+        }
     }
     bar.finish();
+    drop(quotas);
     for w in workers {
         w.join()
             .map_err(|_| anyhow::anyhow!("a worker thread panicked"))??;
@@ -474,7 +517,7 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
             "passive": args.passive, "passive_steps": args.passive_steps,
             "update_interval": args.update_interval, "train_steps": args.train_steps,
             "loss": args.loss, "preset": args.preset, "test_images": args.test_images,
-            "val_images": args.val_images, "seed": args.seed,
+            "val_images": args.val_images, "seed": args.seed, "no_pause": args.no_pause,
         }),
         seconds: started.elapsed().as_secs_f64(),
         interactions: n,

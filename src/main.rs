@@ -2,6 +2,7 @@
 
 use clap::{Parser, Subcommand};
 
+mod bench;
 mod demo;
 mod report;
 
@@ -22,12 +23,11 @@ enum Command {
     Serve(commonfate_server::cli::ServeArgs),
     /// Export the self-labelled examples of a server data dir as a COCO directory.
     Export(commonfate_server::cli::ExportArgs),
-    /// Benchmark ingest over HTTP on loopback (interactions/s, labeling ms per camera).
-    BenchIngest(commonfate_server::bench::BenchIngestArgs),
+    /// Benchmarks: `bench segment`, `bench ingest`, `bench train`.
+    #[command(subcommand)]
+    Bench(bench::BenchCommand),
     /// Train the segmentation network on COCO directories and write a model directory.
     Train(commonfate_model::train_cli::TrainArgs),
-    /// Benchmark training: robust set loss search, loader samples/s, seconds per step, peak RSS.
-    TrainBench(commonfate_model::train_bench::TrainBenchArgs),
     /// Run a robot worker (sim or HTTP robot bridge): segment, pick, place, spool, upload.
     Work(commonfate_worker::cli_work::WorkArgs),
     /// The simulated tabletop: COCO benchmark sets, preview sheet, pick error-mode mix.
@@ -57,9 +57,8 @@ fn main() -> anyhow::Result<()> {
         Command::Demo(args) => demo::run(args),
         Command::Serve(args) => commonfate_server::cli::serve(args),
         Command::Export(args) => commonfate_server::cli::export(args),
-        Command::BenchIngest(args) => commonfate_server::bench::run(args),
+        Command::Bench(cmd) => bench::run(cmd),
         Command::Train(args) => commonfate_model::train_cli::run(args),
-        Command::TrainBench(args) => commonfate_model::train_bench::run(args),
         Command::Work(args) => commonfate_worker::cli_work::run(args),
         Command::Sim(args) => commonfate_worker::sim::cli::run(args),
         Command::Eval(args) => commonfate_model::eval_cli::run(args),

@@ -1,4 +1,4 @@
-//! `commonfate train-bench`: measures what training costs on this machine and prints a table:
+//! `commonfate bench train`: measures what training costs on this machine and prints a table:
 //! the robust set loss search for a batch of 32 56×56 masks, the loader alone (samples/s,
 //! single thread), seconds per training step for score and mask batches (ce and rsl), and the
 //! process's peak resident memory. Benchmarks print numbers; nothing here asserts a time.
@@ -86,7 +86,7 @@ fn synthetic_set(n: usize) -> TrainSet {
     TrainSet::from_images("synthetic", images)
 }
 
-/// Runs `commonfate train-bench`.
+/// Runs `commonfate bench train`.
 pub fn run(args: TrainBenchArgs) -> anyhow::Result<()> {
     let cfg = NetConfig::preset(&args.preset)?;
     let set: Arc<dyn Dataset> = Arc::new(match &args.coco {

@@ -1,4 +1,4 @@
-//! `commonfate bench-ingest`: interactions per second over HTTP on loopback (labelled and
+//! `commonfate bench ingest`: interactions per second over HTTP on loopback (labelled and
 //! committed), and labeling time per camera. Prints a table; asserts nothing.
 //!
 //! Without `--url` the bench starts the server in-process on 127.0.0.1:0 with a temporary
@@ -16,7 +16,7 @@ use crate::label::{LabelConfig, label_camera};
 use crate::startup::Application;
 use crate::synth::{SynthInteraction, multipart_body, png_with_nonce};
 
-/// Arguments of `commonfate bench-ingest`.
+/// Arguments of `commonfate bench ingest`.
 #[derive(Debug, Clone, Args)]
 pub struct BenchIngestArgs {
     /// Interactions to upload.

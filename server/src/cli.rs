@@ -1,4 +1,4 @@
-//! Command-line front ends: `commonfate serve`, `commonfate export`, `commonfate bench-ingest`
+//! Command-line front ends: `commonfate serve`, `commonfate export`, `commonfate bench ingest`
 //! (and the `commonfate-server` binary, which is `serve` alone). `main` is synchronous; each
 //! `run` starts its own tokio runtime.
 

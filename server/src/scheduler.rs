@@ -124,11 +124,16 @@ impl Scheduler {
         self.busy.load(Ordering::Relaxed)
     }
 
-    /// Runs the loop in the background: checks every `poll` whether a run is due.
-    pub fn spawn(self, poll: Duration) -> tokio::task::JoinHandle<()> {
+    /// Runs the loop in the background: checks whether a run is due after every stored
+    /// interaction (`ingested` is notified by the upload handler) and at least every `poll`.
+    pub fn spawn(
+        self,
+        ingested: Arc<tokio::sync::Notify>,
+        poll: Duration,
+    ) -> tokio::task::JoinHandle<()> {
         tokio::spawn(async move {
             loop {
-                tokio::time::sleep(poll).await;
+                let _ = tokio::time::timeout(poll, ingested.notified()).await;
                 match self.step().await {
                     Ok(StepOutcome::Ran {
                         run,

@@ -99,9 +99,10 @@ impl Application {
     ) -> anyhow::Result<()> {
         let store = self.state.store.clone();
         let scheduler = (self.state.config.update_interval > 0).then(|| {
-            self.scheduler
-                .clone()
-                .spawn(std::time::Duration::from_secs(2))
+            self.scheduler.clone().spawn(
+                self.state.ingested.clone(),
+                std::time::Duration::from_secs(5),
+            )
         });
         let app = router(self.state);
         axum::serve(self.listener, app)

@@ -285,6 +285,13 @@ impl<R: Robot> Daemon<R> {
         self.stop.load(Ordering::SeqCst)
     }
 
+    /// Changes the total number of interactions this daemon performs (`None`: no limit).
+    /// Raising it after [`Daemon::run`] returned lets the same robot and world go on, in
+    /// rounds (the demo pauses the robots while the server retrains).
+    pub fn set_quota(&mut self, total: Option<u64>) {
+        self.config.interactions = total;
+    }
+
     fn quota_left(&self) -> bool {
         self.config
             .interactions

@@ -193,6 +193,8 @@ async fn upload(
                 }
             }
             span.record("id", id);
+            // Wakes the training scheduler: a run may now be due.
+            state.ingested.notify_one();
             let rec = state.store.get_interaction(id).await?.ok_or_else(|| {
                 ApiError::Internal(anyhow::anyhow!("row {id} vanished after insert"))
             })?;

@@ -58,6 +58,8 @@ pub struct AppState {
     pub engine: crate::engine::Engine,
     /// Model versions: registration and activation.
     pub registry: crate::models::Registry,
+    /// Notified after every stored interaction (the training scheduler waits on it).
+    pub ingested: Arc<tokio::sync::Notify>,
 }
 
 impl AppState {
@@ -94,6 +96,7 @@ impl AppState {
             config: Arc::new(config),
             engine,
             registry,
+            ingested: Arc::new(tokio::sync::Notify::new()),
         }
     }
 }
