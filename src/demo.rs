@@ -48,13 +48,13 @@ pub struct DemoArgs {
     #[arg(long, default_value_t = 200)]
     pub passive: usize,
     /// Training steps of passive pretraining.
-    #[arg(long, default_value_t = 200)]
+    #[arg(long, default_value_t = 300)]
     pub passive_steps: usize,
     /// Retrain every this many new interactions.
     #[arg(long, default_value_t = 100)]
     pub update_interval: u64,
     /// Training steps of each retraining.
-    #[arg(long, default_value_t = 150)]
+    #[arg(long, default_value_t = 200)]
     pub train_steps: usize,
     /// Mask loss: rsl (robust set loss) or ce.
     #[arg(long, default_value = "rsl")]

@@ -2,6 +2,7 @@
 //! stack (tracing, request metrics, timeout, body limit, panic catcher, JSON 404/405).
 
 pub mod auth;
+pub mod dashboard;
 pub mod dataset;
 pub mod health;
 pub mod interactions;
@@ -190,6 +191,7 @@ impl Modify for BearerScheme {
         models::list_training,
         ops::metrics,
         ops::openapi,
+        dashboard::dashboard,
     ),
     components(schemas(ErrorDoc, RecordDoc, interactions::InteractionPage, health::Health,
         models::ModelList, models::TrainingList, crate::store::ModelVersion, crate::store::TrainingRun)),
@@ -238,6 +240,7 @@ pub fn router(state: AppState) -> Router {
         .merge(interactions::router())
         .merge(dataset::router())
         .merge(segment::router())
+        .merge(dashboard::router())
         .merge(models::router())
         .merge(ops::router())
         .fallback(not_found)

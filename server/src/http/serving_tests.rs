@@ -608,3 +608,39 @@ async fn scheduler_keeps_the_old_model_when_validation_ap_drops() {
         StepOutcome::NotDue { pending: 0 }
     );
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn dashboard_lists_interactions_models_and_runs() {
+    let (app, _m) = with_model(fast_training).await;
+    upload_synth(&app, 1..4).await;
+    scheduler(&app).step().await.unwrap();
+    let (s, b, h) = app.get("/").await;
+    assert_eq!(s, StatusCode::OK);
+    assert!(
+        h.get(header::CONTENT_TYPE)
+            .unwrap()
+            .to_str()
+            .unwrap()
+            .starts_with("text/html")
+    );
+    let page = String::from_utf8(b).unwrap();
+    for needle in [
+        "id=\"summary\"",
+        "3 interactions",
+        "<b id=\"active-model\">v2</b>",
+        "id=\"interactions\"",
+        "/interactions/3/cameras/0/pick_overlay",
+        "id=\"models\"",
+        "id=\"training\"",
+        "id=\"ap-curve\"",
+    ] {
+        assert!(page.contains(needle), "no {needle:?} in the dashboard");
+    }
+    assert_eq!(page.matches("class=\"interaction\"").count(), 3);
+    assert_eq!(page.matches("class=\"model\"").count(), 2);
+    assert_eq!(page.matches("class=\"run\"").count(), 1);
+    // The overlay it links to is served.
+    let (s, _, h) = app.get("/interactions/3/cameras/0/pick_overlay").await;
+    assert_eq!(s, StatusCode::OK);
+    assert_eq!(h.get(header::CONTENT_TYPE).unwrap(), "image/png");
+}
