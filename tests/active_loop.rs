@@ -11,9 +11,10 @@
 //! - `POST /segment` never answered a 5xx (connection errors while the server was down are
 //!   expected and counted separately).
 
+mod common;
+
 use std::collections::BTreeMap;
-use std::io::{BufRead, BufReader, Read, Write};
-use std::net::TcpStream;
+use std::io::{BufRead, BufReader};
 use std::path::Path;
 use std::process::{Child, Command, Stdio};
 use std::sync::Arc;
@@ -76,7 +77,7 @@ fn start_worker(port: u16, seed: u64, n: u64, spool: &Path) -> Child {
         .expect("spawn commonfate work")
 }
 
-/// One HTTP/1.0 request; (status, body).
+/// One request to the server on `port`; (status, body).
 fn request(
     port: u16,
     method: &str,
@@ -84,30 +85,7 @@ fn request(
     ct: Option<&str>,
     body: &[u8],
 ) -> std::io::Result<(u16, Vec<u8>)> {
-    let mut s = TcpStream::connect(("127.0.0.1", port))?;
-    s.set_read_timeout(Some(Duration::from_secs(60)))?;
-    let mut head = format!(
-        "{method} {path} HTTP/1.0\r\nHost: x\r\nContent-Length: {}\r\n",
-        body.len()
-    );
-    if let Some(ct) = ct {
-        head.push_str(&format!("Content-Type: {ct}\r\n"));
-    }
-    head.push_str("\r\n");
-    s.write_all(head.as_bytes())?;
-    s.write_all(body)?;
-    let mut resp = Vec::new();
-    s.read_to_end(&mut resp)?;
-    let split = resp
-        .windows(4)
-        .position(|w| w == b"\r\n\r\n")
-        .ok_or_else(|| std::io::Error::other("no header end"))?;
-    let status = std::str::from_utf8(&resp[..split])
-        .ok()
-        .and_then(|h| h.split_whitespace().nth(1))
-        .and_then(|c| c.parse().ok())
-        .ok_or_else(|| std::io::Error::other("bad status line"))?;
-    Ok((status, resp[split + 4..].to_vec()))
+    common::request(&format!("127.0.0.1:{port}"), method, path, ct, body)
 }
 
 fn get_json(port: u16, path: &str) -> serde_json::Value {

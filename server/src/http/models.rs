@@ -41,6 +41,16 @@ fn parse_id(s: &str) -> Result<i64, ApiError> {
         .ok_or_else(|| ApiError::BadRequest(format!("{s:?} is not a model version (v<N> or N)")))
 }
 
+/// The stored version named by a path segment (`v<N>` or `N`): 400 or 404 otherwise.
+async fn find_version(state: &AppState, id: &str) -> Result<ModelVersion, ApiError> {
+    let id = parse_id(id)?;
+    state
+        .store
+        .get_model_version(id)
+        .await?
+        .ok_or_else(|| ApiError::NotFound(format!("no model version {id}")))
+}
+
 /// All model versions, newest first, and which one is being served.
 #[utoipa::path(get, path = "/models", tag = "models",
     responses((status = 200, body = ModelList), (status = 401, body = ErrorDoc)))]
@@ -63,13 +73,7 @@ pub async fn get_model(
     State(state): State<AppState>,
     Path(id): Path<String>,
 ) -> Result<Json<ModelVersion>, ApiError> {
-    let id = parse_id(&id)?;
-    let v = state
-        .store
-        .get_model_version(id)
-        .await?
-        .ok_or_else(|| ApiError::NotFound(format!("no model version {id}")))?;
-    Ok(Json(v))
+    Ok(Json(find_version(&state, &id).await?))
 }
 
 /// Which graph `GET /models/{id}/onnx` returns.
@@ -102,12 +106,7 @@ pub async fn get_onnx(
             )));
         }
     };
-    let id = parse_id(&id)?;
-    let v = state
-        .store
-        .get_model_version(id)
-        .await?
-        .ok_or_else(|| ApiError::NotFound(format!("no model version {id}")))?;
+    let v = find_version(&state, &id).await?;
     let path = state.registry.version_dir(&v).join(file);
     let bytes = tokio::fs::read(&path)
         .await
