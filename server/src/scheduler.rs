@@ -150,21 +150,12 @@ impl Scheduler {
     }
 
     /// Does one training run if `--update-interval` new labelled interactions have arrived
-    /// since the last (successful or rejected) run; `force` runs regardless of the count.
+    /// since the last (successful or rejected) run, and none is in progress.
     pub async fn step(&self) -> anyhow::Result<StepOutcome> {
-        self.step_inner(false).await
-    }
-
-    /// Does one training run now (if there are positives), whatever the count.
-    pub async fn run_now(&self) -> anyhow::Result<StepOutcome> {
-        self.step_inner(true).await
-    }
-
-    async fn step_inner(&self, force: bool) -> anyhow::Result<StepOutcome> {
         let interval = self.config.update_interval;
         let last = self.store.last_trained_upto().await?;
         let (pending, upto) = self.store.labelled_interactions_after(last).await?;
-        if !force && (interval == 0 || (pending as u64) < interval) {
+        if interval == 0 || (pending as u64) < interval {
             return Ok(StepOutcome::NotDue { pending });
         }
         if self.busy.swap(true, Ordering::SeqCst) {
