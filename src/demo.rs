@@ -56,9 +56,14 @@ pub struct DemoArgs {
     /// Training steps of each retraining.
     #[arg(long, default_value_t = 200)]
     pub train_steps: usize,
-    /// Mask loss: rsl (robust set loss) or ce.
+    /// Mask loss of the retraining on interaction labels: rsl (robust set loss) or ce.
     #[arg(long, default_value = "rsl")]
     pub loss: String,
+    /// Mask loss of passive pretraining. CE by default: measured on noisy sim labels, the
+    /// robust set loss from scratch falls far behind CE, while fine-tuning a CE model with
+    /// it is on par (README, "The learner").
+    #[arg(long, default_value = "ce")]
+    pub passive_loss: String,
     /// Network preset (fast, paper, tiny).
     #[arg(long, default_value = "fast")]
     pub preset: String,
@@ -287,7 +292,7 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
         let set = commonfate_model::data::DataSource::Coco { dir: passive_dir }.load()?;
         let cfg = commonfate_model::train::TrainConfig {
             steps: args.passive_steps,
-            loss: loss(&args.loss)?,
+            loss: loss(&args.passive_loss)?,
             seed: args.seed,
             ..commonfate_model::train::TrainConfig::default()
         };
@@ -516,7 +521,7 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
             "interactions": args.interactions, "workers": args.workers,
             "passive": args.passive, "passive_steps": args.passive_steps,
             "update_interval": args.update_interval, "train_steps": args.train_steps,
-            "loss": args.loss, "preset": args.preset, "test_images": args.test_images,
+            "loss": args.loss, "passive_loss": args.passive_loss, "preset": args.preset, "test_images": args.test_images,
             "val_images": args.val_images, "seed": args.seed, "no_pause": args.no_pause,
         }),
         seconds: started.elapsed().as_secs_f64(),
