@@ -86,8 +86,14 @@ fn draw_lines(
     if text {
         b.caption(title, ("sans-serif", 20));
     }
+    // AP values early in training are small: scale y to the data (at least 0.1, at most 1).
+    let y_max = series
+        .iter()
+        .flat_map(|s| s.2.iter().map(|p| p.1))
+        .fold(0.0f64, f64::max);
+    let y_max = (y_max * 1.25).clamp(0.1, 1.0);
     let mut chart = b
-        .build_cartesian_2d(0.0..x_max.max(1.0), 0.0..1.0)
+        .build_cartesian_2d(0.0..x_max.max(1.0), 0.0..y_max)
         .map_err(|e| anyhow::anyhow!("{e}"))?;
     let mut mesh = chart.configure_mesh();
     if text {
