@@ -235,6 +235,8 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
     if args.workers == 0 || args.interactions == 0 {
         anyhow::bail!("--workers and --interactions must be positive");
     }
+    commonfate_model::loss::MaskLoss::from_name(&args.loss).context("--loss")?;
+    commonfate_model::loss::MaskLoss::from_name(&args.passive_loss).context("--passive-loss")?;
     if args.out.exists() {
         if !args.force {
             anyhow::bail!(
@@ -292,7 +294,7 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
         let set = commonfate_model::data::DataSource::Coco { dir: passive_dir }.load()?;
         let cfg = commonfate_model::train::TrainConfig {
             steps: args.passive_steps,
-            loss: loss(&args.passive_loss)?,
+            loss: commonfate_model::loss::MaskLoss::from_name(&args.passive_loss)?,
             seed: args.seed,
             ..commonfate_model::train::TrainConfig::default()
         };
@@ -573,13 +575,4 @@ fn training_settled(
     let upto = rt.block_on(store.last_trained_upto())?;
     let (pending, _) = rt.block_on(store.labelled_interactions_after(upto))?;
     Ok(!running && (interval == 0 || (pending as u64) < interval))
-}
-
-fn loss(name: &str) -> anyhow::Result<commonfate_model::loss::MaskLoss> {
-    use commonfate_model::loss::{MaskLoss, RslParams};
-    match name {
-        "rsl" => Ok(MaskLoss::Rsl(RslParams::default())),
-        "ce" => Ok(MaskLoss::Ce),
-        other => anyhow::bail!("--loss must be rsl or ce, not {other:?}"),
-    }
 }

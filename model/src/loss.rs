@@ -75,6 +75,19 @@ pub enum MaskLoss {
     Rsl(RslParams),
 }
 
+impl MaskLoss {
+    /// `ce`, or `rsl` with the default [`RslParams`] (the names the command lines take).
+    pub fn from_name(name: &str) -> Result<MaskLoss, ModelError> {
+        match name {
+            "rsl" => Ok(MaskLoss::Rsl(RslParams::default())),
+            "ce" => Ok(MaskLoss::Ce),
+            other => Err(ModelError::Config(format!(
+                "mask loss must be rsl or ce, not {other:?}"
+            ))),
+        }
+    }
+}
+
 /// What one latent-target search found.
 #[derive(Debug, Clone, PartialEq)]
 pub struct LatentTarget {

@@ -193,11 +193,6 @@ impl Engine {
             .replace(model)
     }
 
-    /// Requests waiting or running.
-    pub fn waiting(&self) -> usize {
-        self.waiting.load(std::sync::atomic::Ordering::Relaxed)
-    }
-
     /// Segments `image`: queued at once or refused with [`EngineError::Busy`].
     pub async fn segment(
         &self,
@@ -214,8 +209,10 @@ impl Engine {
             queued: Instant::now(),
             reply,
         };
-        self.waiting
+        let depth = self
+            .waiting
             .fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        metrics::gauge!("commonfate_segment_in_engine").set((depth + 1) as f64);
         match self.tx.try_send(job) {
             Ok(()) => {}
             Err(TrySendError::Full(_)) => {
@@ -263,7 +260,8 @@ fn run(
                 }
             }
         };
-        waiting.fetch_sub(1, std::sync::atomic::Ordering::Relaxed);
+        let depth = waiting.fetch_sub(1, std::sync::atomic::Ordering::Relaxed);
+        metrics::gauge!("commonfate_segment_in_engine").set(depth.saturating_sub(1) as f64);
         metrics::histogram!("commonfate_segment_queue_seconds").record(queue_ms / 1e3);
         // The client may have gone away; nothing to do then.
         let _ = job.reply.send(result);

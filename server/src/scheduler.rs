@@ -21,7 +21,7 @@ use anyhow::Context;
 use commonfate_model::config::NetConfig;
 use commonfate_model::data::{Dataset, TrainImage, TrainSet};
 use commonfate_model::eval::EvalReport;
-use commonfate_model::loss::{MaskLoss, RslParams};
+use commonfate_model::loss::MaskLoss;
 use commonfate_model::proposals::{ProposalEngine, ProposalOptions};
 use commonfate_model::train::{RunOptions, TrainConfig, files, train};
 use commonfate_proto::coco::CocoDataset;
@@ -64,14 +64,6 @@ pub enum StepOutcome {
         /// The version registered (`None` when the run failed).
         version: Option<String>,
     },
-}
-
-fn mask_loss(name: &str) -> anyhow::Result<MaskLoss> {
-    match name {
-        "rsl" => Ok(MaskLoss::Rsl(RslParams::default())),
-        "ce" => Ok(MaskLoss::Ce),
-        other => anyhow::bail!("--train-loss must be rsl or ce, not {other:?}"),
-    }
 }
 
 /// AP@0.5 (and @0.3) of `dir`'s model on the validation set (blocking).
@@ -289,7 +281,7 @@ impl Scheduler {
         let cfg = TrainConfig {
             steps: self.config.train_steps,
             batch: self.config.train_batch,
-            loss: mask_loss(&self.config.train_loss)?,
+            loss: MaskLoss::from_name(&self.config.train_loss)?,
             seed: run_id as u64,
             // Fine-tuning: a shorter warm-up than from scratch.
             warmup: if init_dir.is_some() { 10 } else { 50 },

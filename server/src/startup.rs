@@ -25,6 +25,10 @@ impl Application {
     /// Opens the store in `config.data` (applying migrations) and binds `config.addr`.
     pub async fn build(config: ServerConfig) -> anyhow::Result<Application> {
         let label_config = config.load_label_config()?;
+        // Training settings are checked now, not at the first scheduled run.
+        commonfate_model::loss::MaskLoss::from_name(&config.train_loss).context("--train-loss")?;
+        commonfate_model::config::NetConfig::preset(&config.train_preset)
+            .context("--train-preset")?;
         let store = Store::open(&config.data)
             .await
             .with_context(|| format!("opening the store in {}", config.data.display()))?;
