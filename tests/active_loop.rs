@@ -111,22 +111,10 @@ fn wait_until(what: &str, limit: Duration, mut f: impl FnMut() -> bool) {
 }
 
 fn all_keys(port: u16) -> Vec<String> {
-    let mut out = Vec::new();
-    let mut cursor: Option<String> = None;
-    loop {
-        let path = match &cursor {
-            Some(c) => format!("/interactions?limit=100&cursor={c}"),
-            None => "/interactions?limit=100".to_string(),
-        };
-        let page = get_json(port, &path);
-        for it in page["items"].as_array().unwrap() {
-            out.push(it["meta"]["idempotency_key"].as_str().unwrap().to_string());
-        }
-        match page.get("next_cursor").and_then(|c| c.as_str()) {
-            Some(c) => cursor = Some(c.to_string()),
-            None => return out,
-        }
-    }
+    common::all_interactions(&format!("127.0.0.1:{port}"))
+        .iter()
+        .map(|it| it["meta"]["idempotency_key"].as_str().unwrap().to_string())
+        .collect()
 }
 
 #[test]

@@ -16,7 +16,7 @@ use std::time::{Duration, Instant};
 
 mod common;
 
-use common::request;
+use common::{all_interactions, request};
 use commonfate_server::store::sha256_hex;
 use commonfate_server::synth::{SynthInteraction, multipart_body};
 
@@ -53,25 +53,6 @@ fn upload(addr: &str, s: &SynthInteraction) -> std::io::Result<u16> {
         &body,
     )?
     .0)
-}
-
-fn all_interactions(addr: &str) -> Vec<serde_json::Value> {
-    let mut out = Vec::new();
-    let mut cursor: Option<String> = None;
-    loop {
-        let path = match &cursor {
-            Some(c) => format!("/interactions?limit=100&cursor={c}"),
-            None => "/interactions?limit=100".to_string(),
-        };
-        let (st, body) = request(addr, "GET", &path, None, b"").unwrap();
-        assert_eq!(st, 200);
-        let page: serde_json::Value = serde_json::from_slice(&body).unwrap();
-        out.extend(page["items"].as_array().unwrap().iter().cloned());
-        match page.get("next_cursor").and_then(|c| c.as_str()) {
-            Some(c) => cursor = Some(c.to_string()),
-            None => return out,
-        }
-    }
 }
 
 #[test]

@@ -38,3 +38,23 @@ pub fn request(
         .ok_or_else(|| std::io::Error::other("bad status line"))?;
     Ok((status, resp[split + 4..].to_vec()))
 }
+
+/// Every stored interaction record, following `GET /interactions` cursor pages.
+pub fn all_interactions(addr: &str) -> Vec<serde_json::Value> {
+    let mut out = Vec::new();
+    let mut cursor: Option<String> = None;
+    loop {
+        let path = match &cursor {
+            Some(c) => format!("/interactions?limit=100&cursor={c}"),
+            None => "/interactions?limit=100".to_string(),
+        };
+        let (st, body) = request(addr, "GET", &path, None, b"").unwrap();
+        assert_eq!(st, 200);
+        let page: serde_json::Value = serde_json::from_slice(&body).unwrap();
+        out.extend(page["items"].as_array().unwrap().iter().cloned());
+        match page.get("next_cursor").and_then(|c| c.as_str()) {
+            Some(c) => cursor = Some(c.to_string()),
+            None => return out,
+        }
+    }
+}
