@@ -23,6 +23,9 @@ pub enum BenchCommand {
     /// `POST /segment`: p50/p95 latency and throughput at 1 and 4 clients, engine stage
     /// times, and onnxruntime on the same graphs for the ratio.
     Segment(BenchSegmentArgs),
+    /// The paper's Table 1 and 2×2 generalisation analysis on the sim: bottom-up, strong
+    /// supervision, self-supervised CE / RSL / + human labels, 3 seeds; a markdown table.
+    Experiments(crate::experiments::ExperimentsArgs),
 }
 
 /// `bench segment`.
@@ -61,6 +64,7 @@ pub fn run(cmd: BenchCommand) -> anyhow::Result<()> {
         BenchCommand::Ingest(a) => commonfate_server::bench::run(a),
         BenchCommand::Train(a) => commonfate_model::train_bench::run(a),
         BenchCommand::Segment(a) => segment(a),
+        BenchCommand::Experiments(a) => crate::experiments::run(a),
     }
 }
 

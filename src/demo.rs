@@ -212,7 +212,8 @@ fn style(template: &str) -> anyhow::Result<ProgressStyle> {
     ProgressStyle::with_template(template).context("progress bar template")
 }
 
-fn machine() -> String {
+/// `N cores, M GiB, arch` of this machine, for reports.
+pub fn machine() -> String {
     let cores = std::thread::available_parallelism()
         .map(|n| n.get())
         .unwrap_or(1);
@@ -227,6 +228,51 @@ fn machine() -> String {
         .map(|kb| format!(", {:.0} GiB", kb / 1024.0 / 1024.0))
         .unwrap_or_default();
     format!("{cores} cores{mem}, {}", std::env::consts::ARCH)
+}
+
+/// Passive pretraining: records `pairs.0` before/after pairs of objects moved by someone
+/// else (labelled by frame difference, no human label) into `passive_dir` and trains a model
+/// from scratch on them for `pairs.1` steps into `model_dir`. Returns (images, masks).
+#[allow(clippy::too_many_arguments)]
+pub fn pretrain_passive(
+    passive_dir: &Path,
+    model_dir: &Path,
+    net_cfg: &commonfate_model::config::NetConfig,
+    pairs: (usize, usize),
+    loss: commonfate_model::loss::MaskLoss,
+    seed: u64,
+    on_record: &dyn Fn(usize),
+    on_step: &mut dyn FnMut(usize, f64),
+) -> anyhow::Result<(usize, usize)> {
+    let (count, steps) = pairs;
+    let s = record_passive(
+        &PassiveSpec {
+            count,
+            seed,
+            ..PassiveSpec::default()
+        },
+        passive_dir,
+        on_record,
+    )?;
+    let set = commonfate_model::data::DataSource::Coco {
+        dir: passive_dir.to_path_buf(),
+    }
+    .load()?;
+    let cfg = commonfate_model::train::TrainConfig {
+        steps,
+        loss,
+        seed,
+        ..commonfate_model::train::TrainConfig::default()
+    };
+    commonfate_model::train::train(
+        net_cfg,
+        &cfg,
+        Arc::new(set),
+        model_dir,
+        &commonfate_model::train::RunOptions::default(),
+        &mut |e| on_step(e.step, e.loss),
+    )?;
+    Ok((s.images, s.annotations))
 }
 
 /// Runs the demo.
@@ -280,41 +326,22 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
     std::fs::create_dir_all(args.out.join("models"))?;
     let net_cfg = commonfate_model::config::NetConfig::preset(&args.preset)?;
     if args.passive > 0 {
-        status.set_message(format!("recording {} passive pairs", args.passive));
-        let passive_dir = sets.join("passive");
-        let s = record_passive(
-            &PassiveSpec {
-                count: args.passive,
-                seed: args.seed,
-                ..PassiveSpec::default()
-            },
-            &passive_dir,
-            &|n| status.set_message(format!("recording passive pairs {n}/{}", args.passive)),
-        )?;
-        let set = commonfate_model::data::DataSource::Coco { dir: passive_dir }.load()?;
-        let cfg = commonfate_model::train::TrainConfig {
-            steps: args.passive_steps,
-            loss: commonfate_model::loss::MaskLoss::from_name(&args.passive_loss)?,
-            seed: args.seed,
-            ..commonfate_model::train::TrainConfig::default()
-        };
         let bar = multi.add(ProgressBar::new(args.passive_steps as u64));
         bar.set_style(style(
             "passive pretraining {bar:30} {pos}/{len} [{elapsed_precise} ETA {eta}] {msg}",
         )?);
-        status.set_message(format!(
-            "passive pretraining on {} images, {} motion masks",
-            s.images, s.annotations
-        ));
-        commonfate_model::train::train(
-            &net_cfg,
-            &cfg,
-            Arc::new(set),
+        let loss = commonfate_model::loss::MaskLoss::from_name(&args.passive_loss)?;
+        pretrain_passive(
+            &sets.join("passive"),
             &model0,
-            &commonfate_model::train::RunOptions::default(),
-            &mut |e| {
-                bar.set_position(e.step as u64);
-                bar.set_message(format!("loss {:.3}", e.loss));
+            &net_cfg,
+            (args.passive, args.passive_steps),
+            loss,
+            args.seed,
+            &|n| status.set_message(format!("recording passive pairs {n}/{}", args.passive)),
+            &mut |step, loss| {
+                bar.set_position(step as u64);
+                bar.set_message(format!("loss {loss:.3}"));
             },
         )?;
         bar.finish_and_clear();

@@ -4,6 +4,8 @@ use clap::{Parser, Subcommand};
 
 mod bench;
 mod demo;
+mod experiments;
+mod rearrange;
 mod report;
 
 /// Learning instance segmentation by interaction.
@@ -23,7 +25,7 @@ enum Command {
     Serve(commonfate_server::cli::ServeArgs),
     /// Export the self-labelled examples of a server data dir as a COCO directory.
     Export(commonfate_server::cli::ExportArgs),
-    /// Benchmarks: `bench segment`, `bench ingest`, `bench train`.
+    /// Benchmarks: `bench segment`, `bench ingest`, `bench train`, `bench experiments`.
     #[command(subcommand)]
     Bench(bench::BenchCommand),
     /// Train the segmentation network on COCO directories and write a model directory.
@@ -34,13 +36,19 @@ enum Command {
     Sim(commonfate_worker::sim::cli::SimArgs),
     /// Evaluate an exported model on a COCO directory: AP@0.3/0.5 and per-stage timings.
     Eval(commonfate_model::eval_cli::EvalArgs),
+    /// The downstream task: move objects (sim robot) until the table looks like a target
+    /// image, with the learned segmentation, ground-truth masks and bottom-up proposals.
+    Rearrange(rearrange::RearrangeArgs),
 }
 
 fn main() -> anyhow::Result<()> {
     let cli = Cli::parse();
-    // The demo draws progress bars: only warnings interleave with them unless RUST_LOG says.
+    // Long jobs with progress bars (and an in-process server): only warnings interleave
+    // with the bars unless RUST_LOG says.
     let default = match cli.command {
-        Command::Demo(_) => "warn",
+        Command::Demo(_)
+        | Command::Rearrange(_)
+        | Command::Bench(bench::BenchCommand::Experiments(_)) => "warn",
         _ => "info",
     };
     // `serve` installs its own subscriber (text or JSON lines, `--log-json`).
@@ -62,5 +70,6 @@ fn main() -> anyhow::Result<()> {
         Command::Work(args) => commonfate_worker::cli_work::run(args),
         Command::Sim(args) => commonfate_worker::sim::cli::run(args),
         Command::Eval(args) => commonfate_model::eval_cli::run(args),
+        Command::Rearrange(args) => rearrange::run(args),
     }
 }

@@ -6,7 +6,7 @@
 //!
 //! | preset  | window | k | trunk (stem, stages `channels×blocks`)                 | C   | score head      | mask head | M  | scales                  | object size | params |
 //! |---------|--------|---|--------------------------------------------------------|-----|-----------------|-----------|----|-------------------------|-------------|--------|
-//! | `fast`  | 96     | 6 | 3×3/2 conv 24, 32×1 /2, 48×1 /2, 96×2 /2 (no max-pool) | 64  | 6×6 conv 128 → 1 | FC 256 → 56² | 56 | 2^(0.25·i − 0.75), i=0..6 | 64 px       | ~1.8 M |
+//! | `fast`  | 96     | 6 | 3×3/2 conv 24, 32×1 /2, 48×1 /2, 96×2 /2 (no max-pool) | 64  | 6×6 conv 128 → 1 | FC 256 → 28² | 28 | 2^(0.25·i − 0.75), i=0..6 | 64 px       | ~1.4 M |
 //! | `paper` | 192    | 12| ResNet-18 to stride 16: 7×7/2 conv 64 + max-pool, 64×2, 128×2 /2, 256×2 /2 | 128 | 12×12 conv 512 → 1×1 1024 → 1 | FC 512 → 56² | 56 | 2^(0.25·i − 1.25), i=0..6 | 128 px | ~14 M |
 //!
 //! (`k` = window / 16 feature cells; parameter counts are printed by `commonfate train`.)
@@ -104,7 +104,10 @@ impl NetConfig {
             feature_channels: 64,
             score_hidden: vec![128],
             mask_hidden: 256,
-            mask_size: 56,
+            // 28×28 logits, upsampled bilinearly to the window: smooth masks. Measured at 56
+            // the per-pixel FC outputs stayed speckled (600 steps of strong supervision, 40
+            // sim test images: AP@0.3 0.209 / AP@0.5 0.087 at 56, 0.256 / 0.097 at 28).
+            mask_size: 28,
             scales: (0..7).map(|i| 2f64.powf(0.25 * i as f64 - 0.75)).collect(),
             object_size: 64.0,
             mean: [0.485, 0.456, 0.406],

@@ -1,6 +1,7 @@
 //! commonfate learner: the DeepMask-style network, its training with the robust set loss,
 //! ONNX export, the tract runtime with the proposal engine, and evaluation.
 
+pub mod bottom_up;
 pub mod config;
 pub mod data;
 pub mod error;

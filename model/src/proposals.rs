@@ -64,6 +64,8 @@ pub struct ProposalOptions {
     pub mask_batch: usize,
     /// Scales to scan instead of the model's configured scales.
     pub scales: Option<Vec<f64>>,
+    /// Also compute each proposal's [`Proposal::embedding`].
+    pub embed: bool,
 }
 
 impl Default for ProposalOptions {
@@ -80,6 +82,7 @@ impl Default for ProposalOptions {
             min_area: 16,
             mask_batch: 32,
             scales: None,
+            embed: false,
         }
     }
 }
@@ -141,6 +144,10 @@ pub struct Proposal {
     pub area: u64,
     /// Where the window was.
     pub window: WindowInfo,
+    /// With [`ProposalOptions::embed`]: the trunk features (`features`, C channels) at the
+    /// proposal's scale averaged over the feature cells whose centres fall inside the mask
+    /// (the cell nearest the mask's centroid when none does), L2-normalised.
+    pub embedding: Option<Vec<f32>>,
 }
 
 /// Wall-clock time of each stage of one request, in milliseconds.
@@ -541,12 +548,16 @@ impl ProposalEngine {
             .zip(kept_info)
             .map(|(local, (cand, window))| {
                 let [x0, y0, x1, y1] = local.bounds;
+                let embedding = options
+                    .embed
+                    .then(|| embed(local, &outputs[cand.scale_ix], &inputs[cand.scale_ix]));
                 Proposal {
                     mask: local.to_mask(width, height),
                     score: sigmoid(cand.logit),
                     bbox: [x0 as f64, y0 as f64, (x1 - x0) as f64, (y1 - y0) as f64],
                     area: local.area,
                     window,
+                    embedding,
                 }
             })
             .collect();
@@ -575,6 +586,60 @@ fn crop_window(out: &TrunkOutput, row: usize, col: usize, k: usize, dst: &mut [f
             dst[d..d + k].copy_from_slice(&out.features[src..src + k]);
         }
     }
+}
+
+/// Mean of the feature cells whose centres fall inside `mask`, L2-normalised. Cell (fy, fx)
+/// of a scale covers padded pixels [16fx, 16fx + 16) × [16fy, 16fy + 16); its centre maps to
+/// image pixel ((16fx + 8 − pad) / sx, (16fy + 8 − pad) / sy).
+fn embed(mask: &LocalMask, out: &TrunkOutput, input: &ScaledInput) -> Vec<f32> {
+    let centre = |f: usize, s: f64| ((f * STRIDE + STRIDE / 2) as f64 - input.pad as f64) / s;
+    let plane = out.fh * out.fw;
+    let mut sum = vec![0f32; out.channels];
+    let mut n = 0usize;
+    let (mut sx, mut sy, mut count) = (0f64, 0f64, 0f64);
+    for fy in 0..out.fh {
+        let y = centre(fy, input.sy);
+        if y < mask.bounds[1] as f64 || y >= mask.bounds[3] as f64 {
+            continue;
+        }
+        for fx in 0..out.fw {
+            let x = centre(fx, input.sx);
+            if x < mask.bounds[0] as f64 || x >= mask.bounds[2] as f64 {
+                continue;
+            }
+            let (px, py) = (x as usize, y as usize);
+            if mask.bits[(py - mask.y0) * mask.width() + (px - mask.x0)] != 0 {
+                for (c, s) in sum.iter_mut().enumerate() {
+                    *s += out.features[c * plane + fy * out.fw + fx];
+                }
+                n += 1;
+            }
+        }
+    }
+    if n == 0 {
+        // A mask thinner than a cell: the cell nearest its centroid.
+        let w = mask.width();
+        for (i, &b) in mask.bits.iter().enumerate() {
+            if b != 0 {
+                sx += (mask.x0 + i % w) as f64 + 0.5;
+                sy += (mask.y0 + i / w) as f64 + 0.5;
+                count += 1.0;
+            }
+        }
+        let to_cell = |v: f64, s: f64, len: usize| {
+            let f = ((v / count.max(1.0)) * s + input.pad as f64) / STRIDE as f64;
+            (f.max(0.0) as usize).min(len - 1)
+        };
+        let (fx, fy) = (to_cell(sx, input.sx, out.fw), to_cell(sy, input.sy, out.fh));
+        for (c, s) in sum.iter_mut().enumerate() {
+            *s = out.features[c * plane + fy * out.fw + fx];
+        }
+    }
+    let norm = sum.iter().map(|v| v * v).sum::<f32>().sqrt();
+    if norm > 0.0 {
+        sum.iter_mut().for_each(|v| *v /= norm);
+    }
+    sum
 }
 
 /// The window's footprint in original image coordinates.

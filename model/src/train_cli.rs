@@ -85,6 +85,10 @@ pub struct TrainArgs {
     /// Override the network window size (pixels, a multiple of 16).
     #[arg(long)]
     pub window: Option<usize>,
+    /// Override the preset's mask-head output side M (M×M logits, upsampled bilinearly to
+    /// the window): smaller is smoother and cheaper.
+    #[arg(long)]
+    pub mask_size: Option<usize>,
 }
 
 impl TrainArgs {
@@ -125,6 +129,9 @@ impl TrainArgs {
         if let Some(w) = self.window {
             cfg.window = w;
             cfg.object_size = (w as f64 * 2.0 / 3.0).round();
+        }
+        if let Some(m) = self.mask_size {
+            cfg.mask_size = m;
         }
         cfg.validate()?;
         Ok(cfg)

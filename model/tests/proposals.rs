@@ -174,3 +174,45 @@ fn odd_image_sizes_and_bad_options() {
             .is_err()
     );
 }
+
+#[test]
+fn embeddings_are_unit_vectors_pooled_inside_the_mask() {
+    let (w, h) = (256, 192);
+    let img = common::squares_image(w, h, &[(64, 64), (160, 96)]);
+    let opts = ProposalOptions {
+        min_score: 0.5,
+        ..ProposalOptions::default()
+    };
+    let eng = engine(vec![1.0]);
+    let plain = eng.propose(&img, &opts).unwrap();
+    assert!(plain.proposals.iter().all(|p| p.embedding.is_none()));
+    let embedded = eng
+        .propose(
+            &img,
+            &ProposalOptions {
+                embed: true,
+                ..opts.clone()
+            },
+        )
+        .unwrap();
+    // Embedding changes nothing else.
+    assert_eq!(plain.proposals.len(), embedded.proposals.len());
+    for (a, b) in plain.proposals.iter().zip(&embedded.proposals) {
+        assert_eq!(a.mask, b.mask);
+        assert_eq!(a.score, b.score);
+    }
+    let channels = eng.runtime().geometry().channels;
+    let e: Vec<&Vec<f32>> = embedded
+        .proposals
+        .iter()
+        .map(|p| p.embedding.as_ref().unwrap())
+        .collect();
+    for v in &e {
+        assert_eq!(v.len(), channels);
+        let norm: f32 = v.iter().map(|x| x * x).sum::<f32>().sqrt();
+        assert!((norm - 1.0).abs() < 1e-5, "norm {norm}");
+    }
+    // Two identical red squares look alike to the trunk.
+    let dot: f32 = e[0].iter().zip(e[1]).map(|(a, b)| a * b).sum();
+    assert!(dot > 0.99, "dot {dot}");
+}

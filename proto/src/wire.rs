@@ -73,6 +73,9 @@ pub struct SegmentQuery {
     /// Mask-IoU threshold of non-maximum suppression in (0, 1]; `None` = server default.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub nms_iou: Option<f64>,
+    /// Also return each hypothesis's feature vector ([`Hypothesis::embedding`]).
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub embed: bool,
 }
 
 fn default_max() -> u32 {
@@ -85,6 +88,7 @@ impl Default for SegmentQuery {
             max: DEFAULT_MAX_HYPOTHESES,
             min_score: None,
             nms_iou: None,
+            embed: false,
         }
     }
 }
@@ -142,6 +146,11 @@ pub struct Hypothesis {
     pub angle_rad: f64,
     /// Mask area in pixels.
     pub area: u64,
+    /// With `embed=true`: the trunk's features averaged over the feature cells inside the
+    /// mask (at the scale the hypothesis was found), L2-normalised — compare two with a dot
+    /// product to match segments across images.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub embedding: Option<Vec<f32>>,
 }
 
 /// The chosen hypothesis as recorded with an interaction (the mask is not repeated).
@@ -457,6 +466,8 @@ mod tests {
             assert!(bad.validate().is_err(), "{bad:?}");
         }
         assert!(serde_json::from_str::<SegmentQuery>(r#"{"maxx":3}"#).is_err());
+        let e: SegmentQuery = serde_json::from_str(r#"{"embed":true}"#).unwrap();
+        assert!(e.embed);
     }
 
     #[test]
@@ -470,6 +481,7 @@ mod tests {
             centroid: mask.centroid().unwrap(),
             angle_rad: mask.principal_angle().unwrap(),
             area: mask.area(),
+            embedding: None,
         };
         let r = SegmentResponse {
             model_version: "m-1".into(),

@@ -125,6 +125,7 @@ pub fn run(args: WorkArgs) -> anyhow::Result<()> {
         max: args.max_hypotheses,
         min_score: args.min_score,
         nms_iou: None,
+        embed: false,
     };
     segment
         .validate()

@@ -209,6 +209,9 @@ impl Client {
         if let Some(t) = q.nms_iou {
             url.push_str(&format!("&nms_iou={t}"));
         }
+        if q.embed {
+            url.push_str("&embed=true");
+        }
         let ct = if image.starts_with(&[0xFF, 0xD8]) {
             "image/jpeg"
         } else {

@@ -179,6 +179,7 @@ mod tests {
             centroid: mask.centroid().unwrap(),
             angle_rad: mask.principal_angle().unwrap(),
             area: mask.area(),
+            embedding: None,
         }
     }
 

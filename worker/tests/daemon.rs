@@ -386,6 +386,7 @@ fn hypotheses_steer_the_pick_and_resets_run_every_n() {
                 centroid: m.centroid().unwrap(),
                 angle_rad: m.principal_angle().unwrap(),
                 area: m.area(),
+                embedding: None,
             };
             expected_centroids.push(h.centroid);
             *answer.lock().unwrap() = Some(SegmentResponse {

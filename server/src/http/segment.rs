@@ -30,6 +30,9 @@ pub struct SegmentParams {
     min_score: Option<f64>,
     /// Mask IoU above which NMS drops the lower-scoring hypothesis, (0, 1] (default 0.5).
     nms_iou: Option<f64>,
+    /// `true`: add each hypothesis's L2-normalised feature vector (`embedding`), the trunk's
+    /// features pooled inside its mask, for matching segments across images (default false).
+    embed: Option<bool>,
 }
 
 /// The media type of an image body: from `Content-Type`, which must be PNG or JPEG.
@@ -89,6 +92,7 @@ pub fn hypotheses(set: &commonfate_model::proposals::ProposalSet) -> Vec<Hypothe
             centroid,
             angle_rad: p.mask.principal_angle().unwrap_or(0.0),
             area: p.area,
+            embedding: p.embedding.clone(),
         })
         .collect()
 }
@@ -130,6 +134,7 @@ pub async fn segment(
         max: q.max as usize,
         min_score: q.min_score.map_or(defaults.min_score, |s| s as f32),
         nms_iou: q.nms_iou.unwrap_or(defaults.nms_iou),
+        embed: q.embed,
         ..defaults
     };
     let (width, height) = img.dimensions();

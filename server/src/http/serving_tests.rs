@@ -137,6 +137,23 @@ async fn segment_answers_hypotheses_consistent_with_their_masks() {
     let (s, v, _) = segment(&app, "?min_score=1", "image/png", scene_png(200, 150)).await;
     assert_eq!(s, StatusCode::OK);
     assert!(v["hypotheses"].as_array().unwrap().is_empty());
+    // No embeddings unless asked for; with embed=true the same hypotheses, each with a unit
+    // vector of the model's feature width.
+    assert!(r.hypotheses.iter().all(|h| h.embedding.is_none()));
+    let (s, v, _) = segment(&app, "?max=5&embed=true", "image/png", scene_png(200, 150)).await;
+    assert_eq!(s, StatusCode::OK, "{v}");
+    let e: SegmentResponse = serde_json::from_value(v).unwrap();
+    assert_eq!(e.hypotheses.len(), r.hypotheses.len());
+    let channels = tiny().feature_channels;
+    for (a, b) in e.hypotheses.iter().zip(&r.hypotheses) {
+        assert_eq!(a.mask, b.mask);
+        let v = a.embedding.as_ref().expect("an embedding");
+        assert_eq!(v.len(), channels);
+        let norm: f32 = v.iter().map(|x| x * x).sum::<f32>().sqrt();
+        assert!((norm - 1.0).abs() < 1e-4 || norm == 0.0, "norm {norm}");
+    }
+    let (s, _, _) = segment(&app, "?embed=maybe", "image/png", scene_png(200, 150)).await;
+    assert_eq!(s, StatusCode::BAD_REQUEST);
 }
 
 #[tokio::test]

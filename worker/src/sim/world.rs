@@ -177,8 +177,9 @@ pub struct PickStats {
     pub with_neighbour: u64,
 }
 
-/// The simulated tabletop.
-#[derive(Debug)]
+/// The simulated tabletop. Cloning copies the whole state, random stream included, so a
+/// clone evolves exactly like the original under the same calls.
+#[derive(Clone, Debug)]
 pub struct World {
     config: WorldConfig,
     seed: u64,
@@ -449,6 +450,48 @@ impl World {
         physics::reset_sweeps(&mut self.scene, 8, &mut self.rng);
     }
 
+    /// Moves `count` distinct random objects of the arena to random free poses at least
+    /// `min_shift` arena px from where they were (the downstream rearrangement task makes
+    /// its targets this way); objects for which no such spot is found stay. Returns the ids
+    /// moved.
+    pub fn displace_random(&mut self, count: usize, min_shift: f64) -> Vec<u32> {
+        let mut ids: Vec<u32> = self.scene.objects.iter().map(|o| o.id).collect();
+        ids.shuffle(&mut self.rng);
+        let mut moved = Vec::new();
+        for id in ids.into_iter().take(count) {
+            let Some(i) = self.scene.objects.iter().position(|o| o.id == id) else {
+                continue;
+            };
+            let old = self.scene.objects.remove(i);
+            let far = (0..50).find_map(|_| {
+                super::scene::free_pose(&self.scene, id, 200, &mut self.rng)
+                    .filter(|p| (p.x - old.x).hypot(p.y - old.y) >= min_shift)
+            });
+            match far {
+                Some(p) => {
+                    self.scene.objects.push(p);
+                    moved.push(id);
+                }
+                None => self.scene.objects.insert(i, old),
+            }
+        }
+        moved
+    }
+
+    /// Puts object `id` (on the arena) at arena point (x, y), keeping its angle; no
+    /// collision check. For tests and scripted scenes.
+    pub fn set_pose(&mut self, id: u32, x: f64, y: f64) -> Result<(), SimError> {
+        let o = self
+            .scene
+            .objects
+            .iter_mut()
+            .find(|o| o.id == id)
+            .ok_or_else(|| SimError::InvalidConfig(format!("object {id} is not on the arena")))?;
+        o.x = x;
+        o.y = y;
+        Ok(())
+    }
+
     /// Switches the arena surface to background `id` (any split).
     pub fn set_background(&mut self, id: u32) -> Result<(), SimError> {
         if id >= NUM_BACKGROUNDS {
@@ -463,6 +506,32 @@ impl World {
 mod tests {
     use super::*;
     use crate::sim::PickOutcome;
+
+    #[test]
+    fn displacing_moves_exactly_the_named_objects_and_clones_are_independent() {
+        let w = World::new(WorldConfig::default(), 21);
+        let mut t = w.clone();
+        let moved = t.displace_random(2, 40.0);
+        assert_eq!(moved.len(), 2);
+        for o in w.objects_arena() {
+            let n = t
+                .objects_arena()
+                .into_iter()
+                .find(|p| p.id == o.id)
+                .unwrap();
+            let shift = (n.x - o.x).hypot(n.y - o.y);
+            if moved.contains(&o.id) {
+                assert!(shift >= 40.0, "object {} moved only {shift}", o.id);
+            } else {
+                assert_eq!(shift, 0.0, "object {}", o.id);
+            }
+        }
+        // The original is untouched, and a clone behaves like its original.
+        assert_eq!(w.objects_arena().len(), t.objects_arena().len());
+        let (mut a, mut b) = (w.clone(), w.clone());
+        assert_eq!(a.capture(0), b.capture(0));
+        assert!(t.set_pose(9999, 1.0, 1.0).is_err());
+    }
 
     #[test]
     fn same_seed_same_world_other_seed_differs() {

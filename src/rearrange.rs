@@ -1,0 +1,660 @@
+//! `commonfate rearrange`: the paper's downstream task. Given only a picture of how the
+//! table should look, put the objects there.
+//!
+//! Each episode the sim makes a scene (test objects on test backgrounds, never seen in
+//! training) and a copy of it with 1–3 objects displaced, whose camera-0 image is the
+//! target. The agent, seeing only images:
+//! 1. segments the target image once and the current image before every interaction;
+//! 2. describes each segment: an RGB histogram (4×4×4 bins) of its pixels, its area and,
+//!    from the learned model, the trunk's features pooled inside the mask
+//!    (`POST /segment?embed=true`);
+//! 3. matches current to target segments with an optimal assignment (Kuhn–Munkres, from the
+//!    `pathfinding` crate), pairs costlier than `--max-match-cost` left unmatched;
+//! 4. of the matched pairs whose centroids are more than `--tolerance` px apart, moves the
+//!    best-matched of the least-tried: pick at its centroid (the nearest mask pixel if the
+//!    centroid is off the mask) with the jaws across its major axis — turned by ±45° or 90°
+//!    on later tries of the same target, as a grasp that fails once fails again — and
+//!    place at the target segment's centroid;
+//!
+//! until no matched pair is out of place or `--max-interactions` are spent. Success (from
+//! the sim's ground truth) = every object's centre within `--tolerance` px of its target
+//! centre in camera 0. Three segmenters: the learned model (a running server), an oracle
+//! with the ground-truth masks, and the bottom-up proposals (no learning).
+
+use std::path::{Path, PathBuf};
+
+use std::f64::consts::{FRAC_PI_2, FRAC_PI_4};
+
+use anyhow::Context;
+use clap::Args;
+use commonfate_model::bottom_up::{self, BottomUpOptions};
+use commonfate_proto::mask::Mask;
+use commonfate_proto::wire::SegmentQuery;
+use commonfate_worker::client::{Client, ClientConfig, Segmentation};
+use commonfate_worker::policy::fold_half_turn;
+use commonfate_worker::robot::Frame;
+use commonfate_worker::sim::{Split, World, WorldConfig};
+use image::RgbImage;
+use indicatif::{ProgressBar, ProgressStyle};
+use pathfinding::matrix::Matrix;
+use serde::Serialize;
+
+/// Rearrange objects to match a target image (sim robot), for the learned model, an oracle
+/// and the bottom-up proposals.
+#[derive(Debug, Clone, Args)]
+pub struct RearrangeArgs {
+    /// Server serving the learned model (needed for the `learned` method).
+    #[arg(long)]
+    pub server: Option<String>,
+    /// Worker token for the server.
+    #[arg(long, env = "COMMONFATE_WORKER_TOKEN")]
+    pub token: Option<String>,
+    /// Episodes per method (the same scenes for every method).
+    #[arg(long, default_value_t = 20)]
+    pub episodes: usize,
+    /// Seed of the scenes and of the sim physics.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Methods, comma separated: learned, oracle, bottom-up.
+    #[arg(
+        long,
+        value_delimiter = ',',
+        default_value = "learned,oracle,bottom-up"
+    )]
+    pub methods: Vec<String>,
+    /// Output directory (table, JSON, failure strips).
+    #[arg(long, default_value = "commonfate-rearrange")]
+    pub out: PathBuf,
+    /// Replace --out if it exists.
+    #[arg(long)]
+    pub force: bool,
+    /// Interactions allowed per episode (paper: 10).
+    #[arg(long, default_value_t = 10)]
+    pub max_interactions: u32,
+    /// An object is in place within this many pixels of its target (paper: 15).
+    #[arg(long, default_value_t = 15.0)]
+    pub tolerance: f64,
+    /// Segment pairs costlier than this (0..1) are not matched.
+    #[arg(long, default_value_t = 0.5)]
+    pub max_match_cost: f64,
+    /// Hypotheses asked of the learned model per image.
+    #[arg(long, default_value_t = 15)]
+    pub max_segments: u32,
+}
+
+/// A segment and its description.
+#[derive(Debug, Clone)]
+pub struct Segment {
+    /// Full-image mask.
+    pub mask: Mask,
+    /// Centroid `[x, y]`, pixels.
+    pub centroid: [f64; 2],
+    /// Major-axis angle (radians, y down).
+    pub angle: f64,
+    /// RGB histogram (4×4×4 bins, sums to 1).
+    pub hist: Vec<f32>,
+    /// Pooled trunk features (learned model only), L2-normalised.
+    pub embedding: Option<Vec<f32>>,
+}
+
+impl Segment {
+    /// Describes `mask` in `img`.
+    pub fn describe(img: &RgbImage, mask: Mask, embedding: Option<Vec<f32>>) -> Option<Segment> {
+        let centroid = mask.centroid()?;
+        let angle = mask.principal_angle().unwrap_or(0.0);
+        let mut hist = vec![0f32; 64];
+        let mut n = 0f32;
+        for (p, &m) in img.pixels().zip(mask.data()) {
+            if m != 0 {
+                let [r, g, b] = p.0;
+                hist[usize::from(r / 64) * 16 + usize::from(g / 64) * 4 + usize::from(b / 64)] +=
+                    1.0;
+                n += 1.0;
+            }
+        }
+        if n == 0.0 {
+            return None;
+        }
+        hist.iter_mut().for_each(|h| *h /= n);
+        Some(Segment {
+            mask,
+            centroid,
+            angle,
+            hist,
+            embedding,
+        })
+    }
+
+    /// Matching cost in [0, 1]: the mean of histogram distance (1 − intersection), an area
+    /// term (|log₂ area ratio| / 2, capped at 1) and, when both carry one, the embedding's
+    /// cosine distance / 2.
+    pub fn cost(&self, other: &Segment) -> f64 {
+        let inter: f32 = self
+            .hist
+            .iter()
+            .zip(&other.hist)
+            .map(|(a, b)| a.min(*b))
+            .sum();
+        let mut terms = vec![1.0 - f64::from(inter)];
+        let (a, b) = (
+            self.mask.area().max(1) as f64,
+            other.mask.area().max(1) as f64,
+        );
+        terms.push(((a / b).log2().abs() / 2.0).min(1.0));
+        if let (Some(x), Some(y)) = (&self.embedding, &other.embedding) {
+            let cos: f32 = x.iter().zip(y).map(|(p, q)| p * q).sum();
+            terms.push(((1.0 - f64::from(cos)) / 2.0).clamp(0.0, 1.0));
+        }
+        terms.iter().sum::<f64>() / terms.len() as f64
+    }
+}
+
+/// Optimal one-to-one matching of rows to columns of `cost`, minimising the total; pairs
+/// costlier than `max_cost` are dropped. Returns `(row, column)` pairs sorted by cost.
+pub fn match_segments(cost: &[Vec<f64>], max_cost: f64) -> Vec<(usize, usize)> {
+    let rows = cost.len();
+    let cols = cost.first().map_or(0, Vec::len);
+    if rows == 0 || cols == 0 {
+        return Vec::new();
+    }
+    // Square, with padding at the threshold: assigning to padding means "unmatched".
+    let n = rows.max(cols);
+    let scale = 1e6;
+    let pad = (max_cost * scale).round() as i64;
+    let m = Matrix::from_fn(n, n, |(r, c)| {
+        if r < rows && c < cols {
+            ((cost[r][c].min(max_cost * 2.0 + 1.0)) * scale).round() as i64
+        } else {
+            pad
+        }
+    });
+    let (_, assign) = pathfinding::kuhn_munkres::kuhn_munkres_min(&m);
+    let mut pairs: Vec<(usize, usize)> = assign
+        .iter()
+        .enumerate()
+        .filter(|&(r, &c)| r < rows && c < cols && cost[r][c] <= max_cost)
+        .map(|(r, &c)| (r, c))
+        .collect();
+    pairs.sort_by(|a, b| cost[a.0][a.1].total_cmp(&cost[b.0][b.1]));
+    pairs
+}
+
+/// Whether every object of `target` lies within `tol` camera-0 pixels of its target centre
+/// in `world` (a held or missing object is out of place). Returns (success, misplaced ids).
+pub fn in_place(world: &World, target: &World, tol: f64) -> (bool, Vec<u32>) {
+    let now = world.objects_arena();
+    let mut misplaced = Vec::new();
+    for t in target.objects_arena() {
+        let ok = now.iter().find(|o| o.id == t.id).is_some_and(|o| {
+            let a = world.arena_to_camera(0, [o.x, o.y]);
+            let b = world.arena_to_camera(0, [t.x, t.y]);
+            ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2)).sqrt() <= tol
+        });
+        if !ok {
+            misplaced.push(t.id);
+        }
+    }
+    (misplaced.is_empty(), misplaced)
+}
+
+/// Turns camera-0 images into segments.
+pub trait Segmenter {
+    /// Segments `img`, an image of `world` (only the oracle looks at the world).
+    fn segment(&mut self, img: &RgbImage, world: &World) -> anyhow::Result<Vec<Segment>>;
+}
+
+/// Ground-truth masks.
+pub struct Oracle;
+
+impl Segmenter for Oracle {
+    fn segment(&mut self, img: &RgbImage, world: &World) -> anyhow::Result<Vec<Segment>> {
+        Ok(world
+            .ground_truth(0)
+            .into_iter()
+            .filter(|(_, m)| m.area() >= 100)
+            .filter_map(|(_, m)| Segment::describe(img, m, None))
+            .collect())
+    }
+}
+
+/// The bottom-up baseline.
+pub struct BottomUp(pub BottomUpOptions);
+
+impl Segmenter for BottomUp {
+    fn segment(&mut self, img: &RgbImage, _: &World) -> anyhow::Result<Vec<Segment>> {
+        Ok(bottom_up::propose(img, &self.0)?
+            .into_iter()
+            .filter_map(|p| Segment::describe(img, p.mask, None))
+            .collect())
+    }
+}
+
+/// The learned model behind `POST /segment?embed=true`.
+pub struct Learned(pub Client);
+
+impl Segmenter for Learned {
+    fn segment(&mut self, img: &RgbImage, _: &World) -> anyhow::Result<Vec<Segment>> {
+        let frame = Frame::from_rgb(img);
+        match self.0.segment(&frame.bytes)? {
+            Segmentation::Hypotheses(r) => {
+                let mut out = Vec::new();
+                for h in r.hypotheses {
+                    let mask = Mask::from_rle(&h.mask).context("a hypothesis mask")?;
+                    if let Some(s) = Segment::describe(img, mask, h.embedding) {
+                        out.push(s);
+                    }
+                }
+                Ok(out)
+            }
+            Segmentation::NotReady => anyhow::bail!("the server has no active model"),
+        }
+    }
+}
+
+/// Episode knobs.
+#[derive(Debug, Clone, Copy)]
+pub struct EpisodeConfig {
+    /// Interaction cap.
+    pub max_interactions: u32,
+    /// In-place tolerance, pixels.
+    pub tolerance: f64,
+    /// Matching threshold.
+    pub max_match_cost: f64,
+}
+
+/// How one episode went.
+#[derive(Debug, Clone, Serialize)]
+pub struct Episode {
+    /// Episode index.
+    pub index: usize,
+    /// Objects displaced to make the target.
+    pub displaced: usize,
+    /// Interactions spent.
+    pub interactions: u32,
+    /// Every object within tolerance at the end (ground truth).
+    pub success: bool,
+    /// Failure mode: `interaction-cap` (stopped by the cap), `not-moved` (the agent stopped
+    /// believing it was done while a displaced object was never moved), `misplaced` (it
+    /// stopped with a moved object still out of place), or `None` on success.
+    pub failure: Option<String>,
+}
+
+/// Runs one episode in `world` towards `target`; returns it and the initial, final and
+/// target images.
+pub fn run_episode(
+    seg: &mut dyn Segmenter,
+    world: &mut World,
+    target: &World,
+    cfg: &EpisodeConfig,
+) -> anyhow::Result<(Episode, [RgbImage; 3])> {
+    let mut target_cam = clone_world(target);
+    let target_img = target_cam.capture(0);
+    let goals = seg.segment(&target_img, target)?;
+    let initial = world.objects_arena();
+    let initial_img = world.capture(0);
+    let mut interactions = 0u32;
+    // Moves tried per target segment: a grasp that left the object where it was is retried
+    // at another jaw angle (the sim's grasps fail when the jaws land on material or the
+    // object is wider than the opening that way).
+    let mut attempts = vec![0u32; goals.len()];
+    let capped = loop {
+        let img = world.capture(0);
+        let current = seg.segment(&img, world)?;
+        let cost: Vec<Vec<f64>> = current
+            .iter()
+            .map(|c| goals.iter().map(|g| c.cost(g)).collect())
+            .collect();
+        let mut todo: Vec<(usize, usize)> = match_segments(&cost, cfg.max_match_cost)
+            .into_iter()
+            .filter(|&(c, g)| dist(current[c].centroid, goals[g].centroid) > cfg.tolerance)
+            .collect();
+        // Best-matched first among the least-tried (the sort is stable).
+        todo.sort_by_key(|&(_, g)| attempts[g]);
+        let Some(&(c, g)) = todo.first() else {
+            break false;
+        };
+        if interactions >= cfg.max_interactions {
+            break true;
+        }
+        let from = grasp_point(&current[c]);
+        let to = goals[g].centroid;
+        const OFFSETS: [f64; 4] = [0.0, FRAC_PI_4, -FRAC_PI_4, FRAC_PI_2];
+        let offset = OFFSETS[attempts[g] as usize % OFFSETS.len()];
+        attempts[g] += 1;
+        let jaw = fold_half_turn(current[c].angle + FRAC_PI_2 + offset);
+        let a = world.camera_to_arena(0, from);
+        let b = world.camera_to_arena(0, [from[0] + 8.0 * jaw.cos(), from[1] + 8.0 * jaw.sin()]);
+        let arena_angle = (b[1] - a[1]).atan2(b[0] - a[0]);
+        world.pick(a[0], a[1], arena_angle);
+        let p = world.camera_to_arena(0, to);
+        world.place(p[0], p[1]);
+        interactions += 1;
+    };
+    let final_img = world.capture(0);
+    let (success, misplaced) = in_place(world, target, cfg.tolerance);
+    let failure = (!success).then(|| {
+        if capped {
+            "interaction-cap".to_string()
+        } else {
+            let now = world.objects_arena();
+            let untouched = misplaced.iter().any(|id| {
+                let a = initial.iter().find(|o| o.id == *id);
+                let b = now.iter().find(|o| o.id == *id);
+                matches!((a, b), (Some(a), Some(b)) if a.x == b.x && a.y == b.y)
+            });
+            if untouched { "not-moved" } else { "misplaced" }.to_string()
+        }
+    });
+    Ok((
+        Episode {
+            index: 0,
+            displaced: 0,
+            interactions,
+            success,
+            failure,
+        },
+        [initial_img, final_img, target_img],
+    ))
+}
+
+/// Where to grasp a segment: its centroid, or the mask pixel nearest to it when the
+/// centroid falls outside the mask (a crescent, an L).
+fn grasp_point(s: &Segment) -> [f64; 2] {
+    let [cx, cy] = s.centroid;
+    let w = s.mask.width();
+    if s.mask
+        .get((cx as u32).min(w - 1), (cy as u32).min(s.mask.height() - 1))
+    {
+        return s.centroid;
+    }
+    s.mask
+        .data()
+        .iter()
+        .enumerate()
+        .filter(|(_, v)| **v != 0)
+        .map(|(i, _)| {
+            let (x, y) = ((i as u32 % w) as f64 + 0.5, (i as u32 / w) as f64 + 0.5);
+            [x, y]
+        })
+        .min_by(|a, b| dist(*a, s.centroid).total_cmp(&dist(*b, s.centroid)))
+        .unwrap_or(s.centroid)
+}
+
+fn dist(a: [f64; 2], b: [f64; 2]) -> f64 {
+    ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2)).sqrt()
+}
+
+fn clone_world(w: &World) -> World {
+    w.clone()
+}
+
+/// The sim world of episode `i`: test objects and backgrounds, no resets or background
+/// changes, and its target with 1–3 objects displaced. Returns (world, target, displaced).
+pub fn episode_worlds(seed: u64, i: usize) -> (World, World, usize) {
+    let config = WorldConfig {
+        objects: Split::Test,
+        backgrounds: Split::Test,
+        reset_interval: 0,
+        background_interval: 0,
+        lighting_change_rate: 0.0,
+        ..WorldConfig::default()
+    };
+    let world = World::new(config, seed * 100_003 + i as u64);
+    let mut target = world.clone();
+    let n = 1 + (seed as usize + i) % 3;
+    // At least 40 arena px (≈ 3 tolerances in camera 0) from where each object was.
+    let moved = target.displace_random(n, 40.0);
+    (world, target, moved.len())
+}
+
+/// Method results.
+#[derive(Debug, Clone, Serialize)]
+pub struct MethodResult {
+    /// Method name.
+    pub method: String,
+    /// Episodes.
+    pub episodes: Vec<Episode>,
+    /// Success rate.
+    pub success_rate: f64,
+    /// Mean interactions per episode.
+    pub mean_interactions: f64,
+}
+
+fn strip(images: &[RgbImage; 3]) -> RgbImage {
+    let (w, h) = images[0].dimensions();
+    let gap = 6;
+    let mut out = RgbImage::from_pixel(3 * w + 2 * gap, h, image::Rgb([255, 255, 255]));
+    for (k, img) in images.iter().enumerate() {
+        image::imageops::replace(&mut out, img, i64::from(k as u32 * (w + gap)), 0);
+    }
+    out
+}
+
+/// Runs `commonfate rearrange`.
+pub fn run(args: RearrangeArgs) -> anyhow::Result<()> {
+    if args.episodes == 0 {
+        anyhow::bail!("--episodes must be positive");
+    }
+    for m in &args.methods {
+        if !["learned", "oracle", "bottom-up"].contains(&m.as_str()) {
+            anyhow::bail!("unknown method {m:?} (learned, oracle, bottom-up)");
+        }
+    }
+    if args.methods.iter().any(|m| m == "learned") && args.server.is_none() {
+        anyhow::bail!("the learned method needs --server URL (a server with an active model)");
+    }
+    prepare_out(&args.out, args.force)?;
+    let cfg = EpisodeConfig {
+        max_interactions: args.max_interactions,
+        tolerance: args.tolerance,
+        max_match_cost: args.max_match_cost,
+    };
+    let bar = ProgressBar::new((args.episodes * args.methods.len()) as u64);
+    bar.set_style(
+        ProgressStyle::with_template("rearrange {bar:30} {pos}/{len} [{elapsed_precise}] {msg}")
+            .context("progress template")?,
+    );
+    let mut results = Vec::new();
+    for method in &args.methods {
+        let mut seg: Box<dyn Segmenter> = match method.as_str() {
+            "learned" => {
+                let mut cc =
+                    ClientConfig::new(args.server.clone().unwrap_or_default(), args.token.clone());
+                cc.segment = SegmentQuery {
+                    max: args.max_segments,
+                    embed: true,
+                    ..SegmentQuery::default()
+                };
+                let client = Client::new(cc);
+                Box::new(Learned(client))
+            }
+            "oracle" => Box::new(Oracle),
+            _ => Box::new(BottomUp(BottomUpOptions {
+                max: args.max_segments as usize,
+                ..BottomUpOptions::default()
+            })),
+        };
+        let mut episodes = Vec::new();
+        let mut saved_modes: Vec<String> = Vec::new();
+        for i in 0..args.episodes {
+            bar.set_message(format!("{method}: episode {i}"));
+            let (mut world, target, displaced) = episode_worlds(args.seed, i);
+            let (mut ep, images) = run_episode(seg.as_mut(), &mut world, &target, &cfg)
+                .with_context(|| format!("{method}, episode {i}"))?;
+            ep.index = i;
+            ep.displaced = displaced;
+            if let Some(mode) = &ep.failure
+                && !saved_modes.contains(mode)
+            {
+                let path = args.out.join(format!("failure-{method}-{mode}.png"));
+                strip(&images)
+                    .save(&path)
+                    .with_context(|| format!("writing {}", path.display()))?;
+                saved_modes.push(mode.clone());
+            }
+            episodes.push(ep);
+            bar.inc(1);
+        }
+        let n = episodes.len() as f64;
+        results.push(MethodResult {
+            method: method.clone(),
+            success_rate: episodes.iter().filter(|e| e.success).count() as f64 / n,
+            mean_interactions: episodes
+                .iter()
+                .map(|e| f64::from(e.interactions))
+                .sum::<f64>()
+                / n,
+            episodes,
+        });
+    }
+    bar.finish_and_clear();
+    let md = markdown(&args, &results);
+    std::fs::write(args.out.join("rearrange.md"), &md)?;
+    std::fs::write(
+        args.out.join("rearrange.json"),
+        serde_json::to_vec_pretty(&results)?,
+    )?;
+    println!("{md}");
+    Ok(())
+}
+
+fn prepare_out(out: &Path, force: bool) -> anyhow::Result<()> {
+    if out.exists() {
+        if !force {
+            anyhow::bail!(
+                "{} exists: pass --force to replace it, or choose another --out",
+                out.display()
+            );
+        }
+        std::fs::remove_dir_all(out).with_context(|| format!("removing {}", out.display()))?;
+    }
+    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))
+}
+
+fn markdown(args: &RearrangeArgs, results: &[MethodResult]) -> String {
+    let mut s = format!(
+        "Rearrangement, {} episodes (seed {}), success = every object within {} px, at most {} interactions\n\n\
+         | segmentation | success rate | mean interactions | failures (cap / not moved / misplaced) |\n|---|---|---|---|\n",
+        args.episodes, args.seed, args.tolerance, args.max_interactions
+    );
+    for r in results {
+        let count = |m: &str| {
+            r.episodes
+                .iter()
+                .filter(|e| e.failure.as_deref() == Some(m))
+                .count()
+        };
+        s += &format!(
+            "| {} | {:.0}% | {:.1} | {} / {} / {} |\n",
+            r.method,
+            100.0 * r.success_rate,
+            r.mean_interactions,
+            count("interaction-cap"),
+            count("not-moved"),
+            count("misplaced")
+        );
+    }
+    s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn matching_finds_the_optimal_assignment_and_drops_costly_pairs() {
+        // Greedy would take (0, 0) at 0.1 and then be forced into (1, 1) at 0.9; the optimum
+        // is (0, 1) + (1, 0) = 0.4. Row 2 matches nothing below the threshold.
+        let cost = vec![
+            vec![0.1, 0.2, 0.9],
+            vec![0.2, 0.9, 0.9],
+            vec![0.95, 0.95, 0.95],
+        ];
+        let mut pairs = match_segments(&cost, 0.5);
+        pairs.sort();
+        assert_eq!(pairs, vec![(0, 1), (1, 0)]);
+        // Rectangular both ways.
+        assert_eq!(match_segments(&[vec![0.3, 0.1]], 0.5), vec![(0, 1)]);
+        let mut p = match_segments(&[vec![0.3], vec![0.1]], 0.5);
+        p.sort();
+        assert_eq!(p, vec![(1, 0)]);
+        assert!(match_segments(&[], 0.5).is_empty());
+    }
+
+    #[test]
+    fn in_place_uses_the_15_px_rule() {
+        let (world, target, displaced) = episode_worlds(3, 0);
+        assert!(displaced >= 1);
+        // The target is not reached by doing nothing...
+        let (ok, misplaced) = in_place(&world, &target, 15.0);
+        assert!(!ok);
+        assert_eq!(misplaced.len(), displaced);
+        // ... and a world is in place with respect to itself, and to a copy whose objects
+        // sit 10 px (in camera 0) away but not 20 px away.
+        assert!(in_place(&target, &target, 15.0).0);
+        let t = target.objects_arena()[0];
+        let px = target.arena_to_camera(0, [t.x, t.y]);
+        for (shift, expect) in [(10.0, true), (20.0, false)] {
+            let p = target.camera_to_arena(0, [px[0] + shift, px[1]]);
+            let mut moved = target.clone();
+            moved.set_pose(t.id, p[0], p[1]).unwrap();
+            assert_eq!(in_place(&moved, &target, 15.0).0, expect, "shift {shift}");
+        }
+    }
+
+    /// Sees one square segment: on the first image (the target) at x = 200, on every later
+    /// one at x = 40, so it is always out of place and the agent never finishes.
+    struct Stuck {
+        calls: usize,
+    }
+
+    impl Segmenter for Stuck {
+        fn segment(&mut self, img: &RgbImage, _: &World) -> anyhow::Result<Vec<Segment>> {
+            let x = if self.calls == 0 { 200 } else { 40 };
+            self.calls += 1;
+            let m = Mask::from_fn(img.width(), img.height(), |px, py| {
+                (x..x + 20).contains(&px) && (40..60).contains(&py)
+            });
+            Ok(Segment::describe(img, m, None).into_iter().collect())
+        }
+    }
+
+    #[test]
+    fn episodes_stop_at_the_interaction_cap() {
+        let (mut world, target, _) = episode_worlds(5, 1);
+        let cfg = EpisodeConfig {
+            max_interactions: 10,
+            tolerance: 15.0,
+            max_match_cost: 1.0,
+        };
+        let mut seg = Stuck { calls: 0 };
+        let (ep, images) = run_episode(&mut seg, &mut world, &target, &cfg).unwrap();
+        assert_eq!(ep.interactions, 10);
+        assert_eq!(world.interactions(), 10);
+        // The target, then one look before each of the 10 moves and the one that hit the cap.
+        assert_eq!(seg.calls, 12);
+        assert!(!ep.success);
+        assert_eq!(ep.failure.as_deref(), Some("interaction-cap"));
+        assert_eq!(images[0].dimensions(), images[2].dimensions());
+    }
+
+    #[test]
+    fn the_oracle_solves_an_easy_episode() {
+        // With ground-truth masks the agent reaches the target in most episodes; check a
+        // few and that no episode spends more than the cap.
+        let cfg = EpisodeConfig {
+            max_interactions: 10,
+            tolerance: 15.0,
+            max_match_cost: 0.5,
+        };
+        let mut wins = 0;
+        for i in 0..4 {
+            let (mut world, target, displaced) = episode_worlds(11, i);
+            let (ep, _) = run_episode(&mut Oracle, &mut world, &target, &cfg).unwrap();
+            assert!(ep.interactions <= 10);
+            assert!(ep.interactions as usize >= usize::from(ep.success) * displaced.min(1));
+            wins += usize::from(ep.success);
+        }
+        assert!(wins >= 2, "the oracle solved {wins}/4");
+    }
+}
