@@ -275,6 +275,21 @@ pub fn pretrain_passive(
     Ok((s.images, s.annotations))
 }
 
+/// Creates the output directory `out` of a long job; an existing one is an error unless
+/// `force`, which replaces it.
+pub fn prepare_out(out: &Path, force: bool) -> anyhow::Result<()> {
+    if out.exists() {
+        if !force {
+            anyhow::bail!(
+                "{} exists: pass --force to replace it, or choose another --out",
+                out.display()
+            );
+        }
+        std::fs::remove_dir_all(out).with_context(|| format!("removing {}", out.display()))?;
+    }
+    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))
+}
+
 /// Runs the demo.
 pub fn run(args: DemoArgs) -> anyhow::Result<()> {
     let started = Instant::now();
@@ -283,16 +298,7 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
     }
     commonfate_model::loss::MaskLoss::from_name(&args.loss).context("--loss")?;
     commonfate_model::loss::MaskLoss::from_name(&args.passive_loss).context("--passive-loss")?;
-    if args.out.exists() {
-        if !args.force {
-            anyhow::bail!(
-                "{} exists: pass --force to replace it, or choose another --out",
-                args.out.display()
-            );
-        }
-        std::fs::remove_dir_all(&args.out)
-            .with_context(|| format!("removing {}", args.out.display()))?;
-    }
+    prepare_out(&args.out, args.force)?;
     let sets = args.out.join("sets");
     std::fs::create_dir_all(&sets).with_context(|| format!("creating {}", sets.display()))?;
     let multi = MultiProgress::new();

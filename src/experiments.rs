@@ -211,18 +211,8 @@ pub fn run(args: ExperimentsArgs) -> anyhow::Result<()> {
         anyhow::bail!("--eval-images must be positive");
     }
     let net_cfg = commonfate_model::config::NetConfig::preset(&args.preset)?;
-    if args.out.exists() {
-        if !args.force {
-            anyhow::bail!(
-                "{} exists: pass --force to replace it, or choose another --out",
-                args.out.display()
-            );
-        }
-        std::fs::remove_dir_all(&args.out)
-            .with_context(|| format!("removing {}", args.out.display()))?;
-    }
-    std::fs::create_dir_all(args.out.join("sets"))
-        .with_context(|| format!("creating {}", args.out.display()))?;
+    crate::demo::prepare_out(&args.out, args.force)?;
+    std::fs::create_dir_all(args.out.join("sets"))?;
     // Stages: sets; per seed: pretrain, collect, 4 trainings, 5 models × 4 sets; bottom-up.
     let per_seed = 2 + 4 + 5 * SETS.len() as u64;
     let bar = ProgressBar::new(1 + SETS.len() as u64 + per_seed * args.seeds.len() as u64);

@@ -21,7 +21,7 @@
 //! centre in camera 0. Three segmenters: the learned model (a running server), an oracle
 //! with the ground-truth masks, and the bottom-up proposals (no learning).
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 use std::f64::consts::{FRAC_PI_2, FRAC_PI_4};
 
@@ -443,7 +443,7 @@ pub fn run(args: RearrangeArgs) -> anyhow::Result<()> {
     if args.methods.iter().any(|m| m == "learned") && args.server.is_none() {
         anyhow::bail!("the learned method needs --server URL (a server with an active model)");
     }
-    prepare_out(&args.out, args.force)?;
+    crate::demo::prepare_out(&args.out, args.force)?;
     let cfg = EpisodeConfig {
         max_interactions: args.max_interactions,
         tolerance: args.tolerance,
@@ -516,19 +516,6 @@ pub fn run(args: RearrangeArgs) -> anyhow::Result<()> {
     )?;
     println!("{md}");
     Ok(())
-}
-
-fn prepare_out(out: &Path, force: bool) -> anyhow::Result<()> {
-    if out.exists() {
-        if !force {
-            anyhow::bail!(
-                "{} exists: pass --force to replace it, or choose another --out",
-                out.display()
-            );
-        }
-        std::fs::remove_dir_all(out).with_context(|| format!("removing {}", out.display()))?;
-    }
-    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))
 }
 
 fn markdown(args: &RearrangeArgs, results: &[MethodResult]) -> String {
