@@ -47,7 +47,7 @@ pub struct BenchSegmentArgs {
     /// Client counts to run, comma separated.
     #[arg(long, value_delimiter = ',', default_value = "1,4")]
     pub clients: Vec<usize>,
-    /// Threads of tract's matmul executor.
+    /// Threads of the engine (scales run at once by the trunk, matmul threads of the mask head).
     #[arg(long, default_value_t = 2)]
     pub threads: usize,
     /// onnxruntime reference script (needs `pip install onnxruntime numpy`).
@@ -134,7 +134,7 @@ fn segment(a: BenchSegmentArgs) -> anyhow::Result<()> {
             let set = engine.propose(img, &opts)?;
             if round > 0 {
                 total.push(set.timings.total_ms);
-                trunk.push(set.timings.trunk_ms.iter().map(|t| t.1).sum::<f64>());
+                trunk.push(set.timings.trunk_wall_ms);
                 mask.push(set.timings.mask_ms);
                 masks_run = masks_run.max(set.timings.masks_run);
             }

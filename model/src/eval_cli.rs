@@ -104,6 +104,7 @@ fn add_timings(sum: &mut StageTimings, t: &StageTimings) {
     for (s, x) in sum.trunk_ms.iter_mut().zip(&t.trunk_ms) {
         *s = (x.0, s.1 + x.1);
     }
+    sum.trunk_wall_ms += t.trunk_wall_ms;
     sum.select_ms += t.select_ms;
     sum.mask_ms += t.mask_ms;
     sum.paste_nms_ms += t.paste_nms_ms;
@@ -117,6 +118,7 @@ fn mean_timings(sum: &StageTimings, n: usize) -> StageTimings {
     StageTimings {
         prepare_ms: sum.prepare_ms / d,
         trunk_ms: sum.trunk_ms.iter().map(|&(s, t)| (s, t / d)).collect(),
+        trunk_wall_ms: sum.trunk_wall_ms / d,
         select_ms: sum.select_ms / d,
         mask_ms: sum.mask_ms / d,
         paste_nms_ms: sum.paste_nms_ms / d,
@@ -227,7 +229,7 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
             "time/image   {:.1} ms (prepare {:.1}, trunk {:.1}, select {:.1}, mask head {:.1}, paste+nms {:.1}); {} windows scored, {} masks",
             t.total_ms,
             t.prepare_ms,
-            t.trunk_ms.iter().map(|x| x.1).sum::<f64>(),
+            t.trunk_wall_ms,
             t.select_ms,
             t.mask_ms,
             t.paste_nms_ms,

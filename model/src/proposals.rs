@@ -27,7 +27,7 @@ use commonfate_proto::mask::Mask;
 use image::RgbImage;
 
 use crate::config::STRIDE;
-use crate::runtime::{ModelRuntime, RuntimeError, RuntimeOptions, TrunkOutput};
+use crate::runtime::{ModelRuntime, RuntimeError, RuntimeOptions, TrunkInput, TrunkOutput};
 
 /// Errors of the proposal engine.
 #[derive(Debug, thiserror::Error)]
@@ -155,8 +155,11 @@ pub struct Proposal {
 pub struct StageTimings {
     /// Resizing and padding the image for every scale.
     pub prepare_ms: f64,
-    /// Trunk + score head per scale, `(scale, ms)`.
+    /// Trunk + score head per scale, `(scale, ms)` (scales run concurrently, see
+    /// [`ModelRuntime::run_trunks`], so these may add up to more than `trunk_wall_ms`).
     pub trunk_ms: Vec<(f64, f64)>,
+    /// Trunk + score head over all scales.
+    pub trunk_wall_ms: f64,
     /// Ranking windows and cropping their features.
     pub select_ms: f64,
     /// Mask head.
@@ -444,15 +447,21 @@ impl ProposalEngine {
             .collect();
         timings.prepare_ms = ms(t);
 
+        let t = Instant::now();
+        let trunk_inputs: Vec<TrunkInput<'_>> = inputs
+            .iter()
+            .map(|input| TrunkInput {
+                chw: &input.chw,
+                height: input.height,
+                width: input.width,
+            })
+            .collect();
         let mut outputs: Vec<TrunkOutput> = Vec::with_capacity(inputs.len());
-        for input in &inputs {
-            let t = Instant::now();
-            outputs.push(
-                self.runtime
-                    .run_trunk(&input.chw, input.height, input.width)?,
-            );
-            timings.trunk_ms.push((input.scale, ms(t)));
+        for (input, (out, took)) in inputs.iter().zip(self.runtime.run_trunks(&trunk_inputs)?) {
+            outputs.push(out);
+            timings.trunk_ms.push((input.scale, took));
         }
+        timings.trunk_wall_ms = ms(t);
 
         let t = Instant::now();
         let min_logit = if options.min_score > 0.0 {

@@ -5,12 +5,18 @@
 //! A symbolic-size trunk runs about 2× slower in tract than one concretized to the input
 //! size, and concretizing costs milliseconds, so the runtime keeps the decluttered symbolic
 //! graphs and caches one optimized plan per trunk input size (H, W) and per mask batch size.
-//! Plans run on a tract executor with the configured number of threads (tract's matmul is
-//! single-threaded unless `tract-linalg`'s `multithread-mm` feature and a multithread
-//! executor are both set).
+//! The mask plans run on a tract executor with the configured number of threads (tract's
+//! matmul is single-threaded unless `tract-linalg`'s `multithread-mm` feature and a
+//! multithread executor are both set). The trunk plans are single-threaded and
+//! [`ModelRuntime::run_trunks`] runs that many scales at once instead: tract's pads,
+//! downsamplings and element-wise ops do not split over its matmul executor, so on the
+//! 2-core target two scales at a time finish the 7 scales of the fast preset in ~0.7× the
+//! time of one scale at a time on 2 matmul threads (measured with
+//! `model/examples/profile_trunk.rs`).
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::Instant;
 
@@ -97,6 +103,18 @@ pub struct Geometry {
     pub scales: Vec<f64>,
 }
 
+/// One trunk input for [`ModelRuntime::run_trunks`]: CHW f32 RGB in [0,1], H and W
+/// multiples of 16 and at least one window.
+#[derive(Debug, Clone, Copy)]
+pub struct TrunkInput<'a> {
+    /// `3·height·width` values.
+    pub chw: &'a [f32],
+    /// H.
+    pub height: usize,
+    /// W.
+    pub width: usize,
+}
+
 /// Output of the trunk for one image: features and window score logits, both row-major.
 #[derive(Debug, Clone)]
 pub struct TrunkOutput {
@@ -129,6 +147,11 @@ pub struct ModelRuntime {
     /// Output index of `features` and `score` in the trunk graph.
     trunk_outputs: (usize, usize),
     mask: TypedModel,
+    /// Threads: scales run at once by [`ModelRuntime::run_trunks`], matmul threads of the mask plans.
+    threads: usize,
+    /// Single-threaded: trunk plans.
+    trunk_run_options: RunOptions,
+    /// `threads` matmul threads: mask plans.
     run_options: RunOptions,
     trunk_plans: Mutex<HashMap<(usize, usize), Plan>>,
     mask_plans: Mutex<HashMap<usize, Plan>>,
@@ -291,12 +314,18 @@ impl ModelRuntime {
             executor: Some(executor),
             ..RunOptions::default()
         };
+        let trunk_run_options = RunOptions {
+            executor: Some(Executor::SingleThread),
+            ..RunOptions::default()
+        };
         Ok(Self {
             config,
             geometry,
             trunk,
             trunk_outputs,
             mask,
+            threads: options.threads.max(1),
+            trunk_run_options,
             run_options,
             trunk_plans: Mutex::new(HashMap::new()),
             mask_plans: Mutex::new(HashMap::new()),
@@ -404,7 +433,7 @@ impl ModelRuntime {
         let started = Instant::now();
         let plan = concretize(&self.trunk, &[(2, height), (3, width)], TRUNK_FILE)?
             .into_optimized()
-            .and_then(|m| m.into_runnable_with_options(&self.run_options))
+            .and_then(|m| m.into_runnable_with_options(&self.trunk_run_options))
             .map_err(run_err(TRUNK_FILE))?;
         tracing::debug!(
             height,
@@ -462,6 +491,45 @@ impl ModelRuntime {
     /// Number of cached trunk plans (for tests and metrics).
     pub fn cached_trunk_plans(&self) -> usize {
         self.trunk_plans.lock().map(|c| c.len()).unwrap_or(0)
+    }
+
+    /// Runs the trunk on several images (typically one per scale), up to `threads` of them at
+    /// once, each on one thread: the largest first, every thread taking the next one when it
+    /// is done. Returns, in input order, each output with the milliseconds its run took.
+    pub fn run_trunks(
+        &self,
+        images: &[TrunkInput<'_>],
+    ) -> Result<Vec<(TrunkOutput, f64)>, RuntimeError> {
+        type Done = Result<(TrunkOutput, f64), RuntimeError>;
+        let run = |input: &TrunkInput<'_>| -> Done {
+            let t = Instant::now();
+            self.run_trunk(input.chw, input.height, input.width)
+                .map(|out| (out, t.elapsed().as_secs_f64() * 1e3))
+        };
+        let workers = self.threads.min(images.len());
+        if workers <= 1 {
+            return images.iter().map(run).collect();
+        }
+        let mut order: Vec<usize> = (0..images.len()).collect();
+        order.sort_by_key(|&i| std::cmp::Reverse(images[i].height * images[i].width));
+        let next = AtomicUsize::new(0);
+        let work = || -> Vec<(usize, Done)> {
+            let mut done = Vec::new();
+            while let Some(&i) = order.get(next.fetch_add(1, Ordering::Relaxed)) {
+                done.push((i, run(&images[i])));
+            }
+            done
+        };
+        let mut done = std::thread::scope(|scope| {
+            let helpers: Vec<_> = (1..workers).map(|_| scope.spawn(work)).collect();
+            let mut done = work();
+            for h in helpers {
+                done.extend(h.join().unwrap_or_else(|e| std::panic::resume_unwind(e)));
+            }
+            done
+        });
+        done.sort_by_key(|(i, _)| *i);
+        done.into_iter().map(|(_, r)| r).collect()
     }
 
     /// Runs the trunk on one image given as CHW f32 RGB in [0,1] (`image.len() == 3·H·W`).
