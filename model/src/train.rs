@@ -91,11 +91,15 @@ impl Default for TrainConfig {
         Self {
             steps: 2000,
             batch: 32,
-            lr: 0.02,
+            // AdamW: measured with 600 steps of strong supervision (fast preset, first 40 sim
+            // test images) AP@0.5 0.260 against SGD's 0.097 (lr 0.02, momentum 0.9): under
+            // SGD the mask head's per-pixel mean loss gave it gradients too small to learn
+            // shapes (its loss stalled at ≈ 0.27; AdamW's reaches 0.19).
+            lr: 1e-3,
             warmup: 50,
             lr_milestones: vec![0.6, 0.85],
             lr_gamma: 0.1,
-            optimizer: OptimizerKind::Sgd,
+            optimizer: OptimizerKind::Adamw,
             momentum: 0.9,
             weight_decay: 5e-4,
             loss: MaskLoss::Ce,

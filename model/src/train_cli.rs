@@ -73,8 +73,9 @@ pub struct TrainArgs {
     /// Peak learning rate (default: 0.02 for sgd, 0.001 for adamw).
     #[arg(long)]
     pub lr: Option<f64>,
-    /// Optimizer.
-    #[arg(long, value_enum, default_value = "sgd")]
+    /// Optimizer: adamw (default: its masks are far better here, see README) or sgd with
+    /// momentum 0.9 (the paper's).
+    #[arg(long, value_enum, default_value = "adamw")]
     pub optimizer: OptimizerArg,
     /// Linear learning-rate warm-up steps.
     #[arg(long, default_value_t = 50)]

@@ -42,7 +42,7 @@ fn trained_tiny() -> Net {
     let mut sampler = Sampler::new(set, &cfg, &SamplingConfig::default(), 7).unwrap();
     let net = Net::new(&cfg, &Device::flex()).unwrap();
     let train = TrainConfig {
-        lr: 0.05,
+        lr: 0.01,
         warmup: 0,
         ..TrainConfig::default()
     };

@@ -9,7 +9,8 @@ use commonfate_model::data::{BatchKind, DataSource, Dataset, Sampler, SamplingCo
 use commonfate_model::loss::{MaskLoss, RslParams};
 use commonfate_model::net::Net;
 use commonfate_model::train::{
-    DataManifest, LogEntry, RunOptions, TrainConfig, Trainer, files, load_config, load_net, train,
+    DataManifest, LogEntry, OptimizerKind, RunOptions, TrainConfig, Trainer, files, load_config,
+    load_net, train,
 };
 
 fn tiny_train(steps: usize, loss: MaskLoss) -> TrainConfig {
@@ -17,6 +18,7 @@ fn tiny_train(steps: usize, loss: MaskLoss) -> TrainConfig {
         steps,
         batch: 8,
         lr: 0.05,
+        optimizer: OptimizerKind::Sgd,
         warmup: 0,
         loss,
         ..TrainConfig::default()
@@ -36,26 +38,43 @@ fn loss_decreases_on_a_fixed_batch() {
     );
     let cfg = NetConfig::tiny();
     let mut sampler = Sampler::new(set, &cfg, &SamplingConfig::default(), 3).unwrap();
-    for (kind, loss) in [
-        (BatchKind::Score, MaskLoss::Ce),
-        (BatchKind::Mask, MaskLoss::Ce),
-        (BatchKind::Mask, MaskLoss::Rsl(RslParams::default())),
+    for (kind, loss, optimizer) in [
+        (BatchKind::Score, MaskLoss::Ce, OptimizerKind::Sgd),
+        (BatchKind::Mask, MaskLoss::Ce, OptimizerKind::Sgd),
+        (
+            BatchKind::Mask,
+            MaskLoss::Rsl(RslParams::default()),
+            OptimizerKind::Sgd,
+        ),
+        (BatchKind::Score, MaskLoss::Ce, OptimizerKind::Adamw),
+        (BatchKind::Mask, MaskLoss::Ce, OptimizerKind::Adamw),
+        (
+            BatchKind::Mask,
+            MaskLoss::Rsl(RslParams::default()),
+            OptimizerKind::Adamw,
+        ),
     ] {
         let batch = sampler.batch(kind, 8);
         let net = Net::new(&cfg, &Device::flex()).unwrap();
-        // The mask head (an FC to M² logits) moves slower than the score head at the
-        // same rate on this tiny net; a larger rate lets 40 steps show it learning.
         let mut tc = tiny_train(40, loss);
-        if kind == BatchKind::Mask {
-            tc.lr = 0.2;
-        }
+        tc.optimizer = optimizer;
+        tc.lr = match (optimizer, kind) {
+            // With SGD the mask head (an FC to M² logits under a per-pixel mean loss) moves
+            // slower than the score head at the same rate; a larger rate lets 40 steps show it.
+            (OptimizerKind::Sgd, BatchKind::Mask) => 0.2,
+            (OptimizerKind::Sgd, _) => 0.05,
+            (OptimizerKind::Adamw, _) => 0.01,
+        };
         let mut trainer = Trainer::new(net, &tc).unwrap();
         let losses: Vec<f64> = (0..40)
             .map(|_| trainer.step(&batch).unwrap().loss)
             .collect();
         let first = losses[..3].iter().sum::<f64>() / 3.0;
         let last = losses[37..].iter().sum::<f64>() / 3.0;
-        assert!(last < 0.8 * first, "{kind:?} {loss:?}: {losses:?}");
+        assert!(
+            last < 0.8 * first,
+            "{kind:?} {loss:?} {optimizer:?}: {losses:?}"
+        );
     }
 }
 
