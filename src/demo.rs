@@ -595,7 +595,9 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// No training run in progress and fewer than `interval` labelled interactions waiting.
+/// No training run in progress, and either fewer than `interval` labelled interactions
+/// waiting or no positive label at all (the scheduler trains on positives only, so it
+/// would never start and the pending count would never fall).
 fn training_settled(
     rt: &tokio::runtime::Runtime,
     store: &commonfate_server::store::Store,
@@ -607,5 +609,6 @@ fn training_settled(
         .is_some_and(|r| r.state == commonfate_server::store::RunState::Running);
     let upto = rt.block_on(store.last_trained_upto())?;
     let (pending, _) = rt.block_on(store.labelled_interactions_after(upto))?;
-    Ok(!running && (interval == 0 || (pending as u64) < interval))
+    let (positives, _) = rt.block_on(store.label_outcomes(None))?;
+    Ok(!running && (interval == 0 || (pending as u64) < interval || positives == 0))
 }

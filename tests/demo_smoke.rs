@@ -1,0 +1,59 @@
+//! The demo end to end on tiny settings through the real binary: passive pretraining, two
+//! sim robots in rounds of 4 interactions, retraining, evaluation, report. With so few
+//! interactions a round can hold no positive label (the scheduler then has nothing to train
+//! on); the demo used to wait for that training forever.
+
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+#[test]
+fn tiny_demo_finishes_and_writes_its_report() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("demo");
+    let mut child = Command::new(env!("CARGO_BIN_EXE_commonfate"))
+        .args(["demo", "--interactions", "8", "--update-interval", "4"])
+        .args([
+            "--train-steps",
+            "3",
+            "--passive",
+            "6",
+            "--passive-steps",
+            "3",
+        ])
+        .args([
+            "--preset",
+            "tiny",
+            "--test-images",
+            "2",
+            "--val-images",
+            "2",
+        ])
+        .arg("--out")
+        .arg(&out)
+        .env("NO_COLOR", "1")
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .expect("spawn commonfate demo");
+    let started = Instant::now();
+    let status = loop {
+        if let Some(status) = child.try_wait().unwrap() {
+            break status;
+        }
+        if started.elapsed() > Duration::from_secs(300) {
+            let _ = child.kill();
+            panic!("the tiny demo did not finish in 300 s");
+        }
+        std::thread::sleep(Duration::from_millis(200));
+    };
+    assert!(status.success(), "demo exited with {status}");
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
+    let versions = report["versions"]
+        .as_array()
+        .expect("versions in report.json");
+    assert!(!versions.is_empty(), "{report}");
+    for file in ["report.html", "ap.png", "masks.png"] {
+        assert!(out.join(file).is_file(), "{file} missing");
+    }
+}
