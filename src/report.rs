@@ -173,6 +173,9 @@ pub fn overlay(img: &RgbImage, masks: &[Mask]) -> RgbImage {
 }
 
 /// A grid of the first `n` test images with the model's masks scoring ≥ 0.5 (at most 8).
+/// Hypotheses drawn per test image in `masks.png`.
+const MASKS_PER_IMAGE: usize = 5;
+
 fn mask_grid(
     ev: &Evaluated,
     test_dir: &Path,
@@ -192,11 +195,17 @@ fn mask_grid(
         let img = image::open(&path)
             .with_context(|| format!("reading {}", path.display()))?
             .to_rgb8();
-        let masks: Vec<Mask> = ev
+        // The best hypotheses whatever their score: a fixed score threshold shows nothing
+        // for a model whose scores are low but whose ranking is useful.
+        let mut mine: Vec<_> = ev
             .test_detections
             .iter()
-            .filter(|d| d.image_id == info.id && d.score >= 0.5)
-            .take(8)
+            .filter(|d| d.image_id == info.id)
+            .collect();
+        mine.sort_by(|a, b| b.score.total_cmp(&a.score));
+        let masks: Vec<Mask> = mine
+            .into_iter()
+            .take(MASKS_PER_IMAGE)
             .filter_map(|d| Mask::from_rle(&d.segmentation).ok())
             .collect();
         let tile = overlay(&img, &masks);
@@ -356,7 +365,7 @@ img{{max-width:100%;border:1px solid #ddd;margin:6px 0}}</style></head><body>
 <h2>AP vs interactions</h2><img src="ap.png" alt="AP vs interactions">
 <h2>The robot performs better experiments with time</h2><img src="recall.png" alt="recall and pick success">
 <h2>Precision–recall</h2><img src="pr.png" alt="precision-recall curves">
-<h2>Test images with the last model's masks (score ≥ 0.5)</h2><img src="masks.png" alt="masks">
+<h2>Test images with the last model's {MASKS_PER_IMAGE} best-scored masks each</h2><img src="masks.png" alt="masks">
 <p>Numbers: <a href="report.json">report.json</a>.</p>
 </body></html>
 "#,
