@@ -4,7 +4,7 @@
 mod common;
 
 use common::{C, K, M, SCORE_BIAS, SCORE_WEIGHT};
-use commonfate_model::runtime::{ModelRuntime, RuntimeError, RuntimeOptions};
+use commonfate_model::runtime::{ModelRuntime, RuntimeError, RuntimeOptions, TrunkInput};
 
 fn runtime(threads: usize) -> ModelRuntime {
     ModelRuntime::from_parts(
@@ -215,4 +215,37 @@ fn broken_models_are_rejected_at_load() {
         ModelRuntime::load(dir.path(), &opts),
         Err(RuntimeError::Config(_))
     ));
+}
+
+#[test]
+fn several_scales_at_once_match_one_at_a_time_in_input_order() {
+    // Sizes out of area order, so the largest-first schedule differs from the input order;
+    // a bad size among them fails the whole call with that input's error.
+    let sizes = [(64, 80), (128, 144), (96, 96), (80, 160), (64, 64)];
+    let images: Vec<Vec<f32>> = sizes
+        .iter()
+        .enumerate()
+        .map(|(i, &(h, w))| noise(3 * h * w, 100 + i as u64))
+        .collect();
+    let inputs: Vec<TrunkInput<'_>> = sizes
+        .iter()
+        .zip(&images)
+        .map(|(&(height, width), chw)| TrunkInput { chw, height, width })
+        .collect();
+    let sequential = runtime(1);
+    for threads in [2, 3] {
+        let rt = runtime(threads);
+        let outs = rt.run_trunks(&inputs).unwrap();
+        assert_eq!(outs.len(), sizes.len());
+        for ((out, ms), (input, &(h, w))) in outs.iter().zip(inputs.iter().zip(&sizes)) {
+            assert!(*ms >= 0.0);
+            assert_eq!((out.fh, out.fw), (h / 16, w / 16));
+            let want = sequential.run_trunk(input.chw, h, w).unwrap();
+            assert_eq!(out.features, want.features, "{h}×{w} at {threads} threads");
+            assert_eq!(out.score, want.score, "{h}×{w} at {threads} threads");
+        }
+        let mut bad = inputs.clone();
+        bad[2].height = 90;
+        assert!(matches!(rt.run_trunks(&bad), Err(RuntimeError::Input(_))));
+    }
 }
