@@ -7,22 +7,19 @@
 //! knobs (`TRACT_*` environment variables) apply as usual.
 
 use std::collections::HashMap;
+use std::path::Path;
 use std::time::Instant;
 
 use anyhow::{Context, Result};
 use commonfate_model::config::NetConfig;
+use commonfate_model::proposals::trunk_input_size;
+use commonfate_model::runtime::{ModelRuntime, RuntimeOptions, TrunkInput};
 use tract_onnx::prelude::*;
 use tract_onnx::tract_core::plan::SimpleState;
 use tract_onnx::tract_core::runtime::RunOptions;
 use tract_onnx::tract_core::tract_linalg::multithread::Executor;
 
 type Plan = Arc<TypedRunnableModel>;
-
-/// The padded trunk input (H, W) of a 430×350 image at `scale`, as the proposal engine builds it.
-fn padded(scale: f64, window: usize) -> (usize, usize) {
-    let up = |v: f64| ((v * scale).round() as usize + window).div_ceil(16) * 16;
-    (up(350.0), up(430.0))
-}
 
 fn plan(model: &TypedModel, (h, w): (usize, usize), threads: usize) -> Result<Plan> {
     let fact = model.input_fact(0)?.clone();
@@ -47,12 +44,18 @@ fn plan(model: &TypedModel, (h, w): (usize, usize), threads: usize) -> Result<Pl
         .into_runnable_with_options(&options)
 }
 
-fn input((h, w): (usize, usize)) -> TValue {
-    let t: Tensor = tract_ndarray::Array4::<f32>::from_shape_fn((1, 3, h, w), |(_, c, y, x)| {
-        ((c + y * 7 + x * 3) % 17) as f32 / 17.0
-    })
-    .into();
-    t.into_tvalue()
+/// A deterministic CHW test image in [0, 1].
+fn pixels((h, w): (usize, usize)) -> Vec<f32> {
+    (0..3 * h * w)
+        .map(|i| {
+            let (c, y, x) = (i / (h * w), i / w % h, i % w);
+            ((c + y * 7 + x * 3) % 17) as f32 / 17.0
+        })
+        .collect()
+}
+
+fn input(size: (usize, usize)) -> Result<TValue> {
+    Ok(Tensor::from_shape(&[1, 3, size.0, size.1], &pixels(size))?.into_tvalue())
 }
 
 /// Minimum and median of `runs` timings of `f` after two warm-up calls, in ms.
@@ -85,7 +88,7 @@ fn main() -> Result<()> {
     let sizes: Vec<(usize, usize)> = config
         .scales
         .iter()
-        .map(|&s| padded(s, config.window))
+        .map(|&s| trunk_input_size(430, 350, s, config.window, config.stride))
         .collect();
     let size = match flag("--size") {
         Some(s) => {
@@ -104,7 +107,7 @@ fn main() -> Result<()> {
 
     // Per-op profile at one size.
     let p = plan(&model, size, threads)?;
-    let x = input(size);
+    let x = input(size)?;
     let mut state = SimpleState::new(&p)?;
     let runs = 10;
     let mut per_node: HashMap<usize, f64> = HashMap::new();
@@ -149,14 +152,10 @@ fn main() -> Result<()> {
     }
 
     // All scales: one at a time on `threads` matmul threads vs `threads` scales at once.
-    let inputs: Vec<TValue> = sizes.iter().map(|&s| input(s)).collect();
+    let inputs: Vec<TValue> = sizes.iter().map(|&s| input(s)).collect::<Result<_>>()?;
     let multi: Vec<Plan> = sizes
         .iter()
         .map(|&s| plan(&model, s, threads))
-        .collect::<Result<_>>()?;
-    let single: Vec<Plan> = sizes
-        .iter()
-        .map(|&s| plan(&model, s, 1))
         .collect::<Result<_>>()?;
     let (min, med) = time(10, || {
         for (p, x) in multi.iter().zip(&inputs) {
@@ -168,31 +167,20 @@ fn main() -> Result<()> {
         "{} scales one at a time, {threads} matmul threads: min {min:.1} ms, median {med:.1} ms",
         sizes.len()
     );
+    // What the serving engine does: ModelRuntime::run_trunks, `threads` scales at once.
+    let runtime = ModelRuntime::load(Path::new(dir), &RuntimeOptions { threads })?;
+    let chw: Vec<Vec<f32>> = sizes.iter().map(|&s| pixels(s)).collect();
+    let trunk_inputs: Vec<TrunkInput<'_>> = sizes
+        .iter()
+        .zip(&chw)
+        .map(|(&(height, width), chw)| TrunkInput { chw, height, width })
+        .collect();
     let (min, med) = time(10, || {
-        let next = std::sync::atomic::AtomicUsize::new(0);
-        // Largest first, each thread taking the next one: what ModelRuntime::run_trunks does.
-        let mut order: Vec<usize> = (0..sizes.len()).collect();
-        order.sort_by_key(|&i| std::cmp::Reverse(sizes[i].0 * sizes[i].1));
-        std::thread::scope(|scope| {
-            let work = || -> Result<()> {
-                loop {
-                    let k = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-                    let Some(&i) = order.get(k) else {
-                        return Ok(());
-                    };
-                    single[i].run(tvec!(inputs[i].clone()))?;
-                }
-            };
-            let handles: Vec<_> = (1..threads).map(|_| scope.spawn(work)).collect();
-            work()?;
-            for h in handles {
-                h.join().expect("profile thread panicked")?;
-            }
-            Ok(())
-        })
+        runtime.run_trunks(&trunk_inputs)?;
+        Ok(())
     })?;
     println!(
-        "{} scales, {threads} at once, 1 thread each: min {min:.1} ms, median {med:.1} ms",
+        "{} scales, {threads} at once, 1 thread each (run_trunks): min {min:.1} ms, median {med:.1} ms",
         sizes.len()
     );
     Ok(())

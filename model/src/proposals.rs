@@ -307,6 +307,30 @@ fn logit(p: f32) -> f32 {
     (p / (1.0 - p)).ln()
 }
 
+/// `(scaled width, scaled height, padded width, padded height)` of a `w`×`h` image at
+/// `scale`: resized, padded by half a window on every side, rounded up to the stride.
+fn scaled_sizes(w: usize, h: usize, scale: f64, window: usize, stride: usize) -> [usize; 4] {
+    let sw = ((w as f64 * scale).round() as usize).max(1);
+    let sh = ((h as f64 * scale).round() as usize).max(1);
+    let pad = window / 2;
+    let width = (sw + 2 * pad).div_ceil(stride) * stride;
+    let height = (sh + 2 * pad).div_ceil(stride) * stride;
+    [sw, sh, width, height]
+}
+
+/// The trunk input size `(height, width)` the engine builds for a `width`×`height` image
+/// at `scale` (what its plans are concretized for).
+pub fn trunk_input_size(
+    width: usize,
+    height: usize,
+    scale: f64,
+    window: usize,
+    stride: usize,
+) -> (usize, usize) {
+    let [_, _, pw, ph] = scaled_sizes(width, height, scale, window, stride);
+    (ph, pw)
+}
+
 /// Resizes `image` by `scale` (bilinear) into a padded CHW f32 buffer in [0, 1].
 fn prepare(
     image: &RgbImage,
@@ -316,12 +340,9 @@ fn prepare(
     mean: [f32; 3],
 ) -> ScaledInput {
     let (w, h) = (image.width() as usize, image.height() as usize);
-    let sw = ((w as f64 * scale).round() as usize).max(1);
-    let sh = ((h as f64 * scale).round() as usize).max(1);
+    let [sw, sh, width, height] = scaled_sizes(w, h, scale, window, stride);
     let (sx, sy) = (sw as f64 / w as f64, sh as f64 / h as f64);
     let pad = window / 2;
-    let width = (sw + 2 * pad).div_ceil(stride) * stride;
-    let height = (sh + 2 * pad).div_ceil(stride) * stride;
     let plane = width * height;
     let mut chw = vec![0f32; 3 * plane];
     for (c, m) in mean.iter().enumerate() {
@@ -410,14 +431,11 @@ impl ProposalEngine {
     ) -> Result<(), ProposalError> {
         options.validate()?;
         let g = self.runtime.geometry();
-        let blank = RgbImage::new(width.max(1), height.max(1));
         let scales = options.scales.clone().unwrap_or_else(|| g.scales.clone());
+        let (w, h) = (width.max(1) as usize, height.max(1) as usize);
         let sizes: Vec<(usize, usize)> = scales
             .iter()
-            .map(|&s| {
-                let p = prepare(&blank, s, g.window, g.stride, [0.0; 3]);
-                (p.height, p.width)
-            })
+            .map(|&s| trunk_input_size(w, h, s, g.window, g.stride))
             .collect();
         self.runtime.warm_up(&sizes, options.mask_batch)?;
         Ok(())
