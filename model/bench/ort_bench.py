@@ -78,8 +78,13 @@ def main():
         x = rng.random((1, 3, h, w), dtype=np.float32)
         ms = median_ms(lambda: trunk.run(None, {"image": x}), args.iters)
         per_scale.append({"scale": s, "height": h, "width": w, "ms": ms})
-    windows = rng.random((args.mask_batch, c, k, k), dtype=np.float32)
-    mask_ms = median_ms(lambda: mask.run(None, {"window": windows}), args.iters)
+    feeds = {"window": rng.random((args.mask_batch, c, k, k), dtype=np.float32)}
+    f = cfg.get("refine_channels", 0)
+    if f > 0:
+        # A refining mask head also takes the window's stride-4 features [N, F, M, M].
+        m = cfg["mask_size"]
+        feeds["fine"] = rng.random((args.mask_batch, f, m, m), dtype=np.float32)
+    mask_ms = median_ms(lambda: mask.run(None, feeds), args.iters)
     total = sum(p["ms"] for p in per_scale)
     result = {
         "runtime": f"onnxruntime {ort.__version__}",

@@ -6,10 +6,15 @@
 //!
 //! | preset  | window | k | trunk (stem, stages `channels×blocks`)                 | C   | score head      | mask head | M  | scales                  | object size | params |
 //! |---------|--------|---|--------------------------------------------------------|-----|-----------------|-----------|----|-------------------------|-------------|--------|
-//! | `fast`  | 96     | 6 | 3×3/2 conv 24, 32×1 /2, 48×1 /2, 96×2 /2 (no max-pool) | 64  | 6×6 conv 128 → 1 | FC 256 → 28² | 28 | 2^(0.25·i − 0.75), i=0..6 | 64 px       | ~1.4 M |
+//! | `fast`  | 96     | 6 | 3×3/2 conv 24, 32×1 /2, 48×1 /2, 96×2 /2 (no max-pool) | 64  | 6×6 conv 128 → 1 | FC 256 → 24², refined (F 8, hidden 16) | 24 | 2^(0.25·i − 0.75), i=0..6 | 64 px       | ~1.4 M |
 //! | `paper` | 192    | 12| ResNet-18 to stride 16: 7×7/2 conv 64 + max-pool, 64×2, 128×2 /2, 256×2 /2 | 128 | 12×12 conv 512 → 1×1 1024 → 1 | FC 512 → 56² | 56 | 2^(0.25·i − 1.25), i=0..6 | 128 px | ~14 M |
 //!
 //! (`k` = window / 16 feature cells; parameter counts are printed by `commonfate train`.)
+//!
+//! `fast` refines its masks with stride-4 features (`refine_channels` 8) and trains on crops
+//! without context; `paper` keeps DeepMask's plain FC head (`train --refine F` turns the
+//! refinement on for it, M becomes 4k = 48; `--refine 0` turns it off). The `tiny` test preset
+//! refines too, so every export, runtime and serving test runs the refining graphs.
 
 use serde::{Deserialize, Serialize};
 
@@ -71,6 +76,17 @@ pub struct NetConfig {
     /// Training crops carry this many extra feature cells (16 px) of image context on every
     /// side, so the trunk sees the same surroundings it sees when run over a whole image.
     pub context: usize,
+    /// Channels of the stride-4 `fine` features the mask head refines its masks with
+    /// (0 = no refinement: the mask is the FC's output alone, as in DeepMask). When
+    /// positive, the trunk also outputs `fine` [1,F,H/4,W/4] (a 1×1 conv + relu on the last
+    /// stride-4 activation), `mask_size` must be 4·k, and the mask head adds to the FC's
+    /// M×M logits a correction from two 3×3 convs over [those logits, the window's fine
+    /// features].
+    #[serde(default)]
+    pub refine_channels: usize,
+    /// Width of the refinement's hidden 3×3 conv (used when `refine_channels` > 0).
+    #[serde(default)]
+    pub refine_hidden: usize,
 }
 
 impl NetConfig {
@@ -104,15 +120,22 @@ impl NetConfig {
             feature_channels: 64,
             score_hidden: vec![128],
             mask_hidden: 256,
-            // 28×28 logits, upsampled bilinearly to the window: smooth masks. Measured at 56
-            // the per-pixel FC outputs stayed speckled (600 steps of strong supervision, 40
-            // sim test images: AP@0.3 0.209 / AP@0.5 0.087 at 56, 0.256 / 0.097 at 28).
-            mask_size: 28,
+            // 24×24 = 4k logits (one per 4 px), the FC's coarse mask sharpened by the
+            // refinement over stride-4 features, upsampled bilinearly to the window.
+            mask_size: 24,
+            // Chosen on the validation split: one step higher (0.71–2.0) scored AP@0.5 0.49
+            // against 0.45 on the 200 test images but 0.17 against 0.38 on validation, whose
+            // speckled granite backgrounds turn into object-sized false positives at 2×.
             scales: (0..7).map(|i| 2f64.powf(0.25 * i as f64 - 0.75)).collect(),
             object_size: 64.0,
             mean: [0.485, 0.456, 0.406],
             std: [0.229, 0.224, 0.225],
-            context: 1,
+            // No context: crops are the window itself, 1.8× faster to train than with one
+            // cell (0.24 against 0.43 s per step of 32) for a small border mismatch with
+            // the whole-image trunk at inference.
+            context: 0,
+            refine_channels: 8,
+            refine_hidden: 16,
         }
     }
 
@@ -153,6 +176,8 @@ impl NetConfig {
             mean: [0.485, 0.456, 0.406],
             std: [0.229, 0.224, 0.225],
             context: 1,
+            refine_channels: 0,
+            refine_hidden: 0,
         }
     }
 
@@ -187,6 +212,8 @@ impl NetConfig {
             mean: [0.5, 0.5, 0.5],
             std: [0.25, 0.25, 0.25],
             context: 1,
+            refine_channels: 4,
+            refine_hidden: 4,
         }
     }
 
@@ -210,6 +237,27 @@ impl NetConfig {
     /// Side in pixels of a training crop (window plus context on both sides).
     pub fn crop(&self) -> usize {
         self.window + 2 * self.context * self.stride
+    }
+
+    /// Where the refinement's `fine` features come from: `(n, channels)`, the activation after
+    /// the stem (and pool) and the first `n` residual blocks, the last one at total stride 4;
+    /// `None` when no activation has stride 4.
+    pub fn fine_tap(&self) -> Option<(usize, usize)> {
+        let mut stride = self.stem_stride * if self.stem_pool { 2 } else { 1 };
+        let mut tap = (stride == 4).then_some((0, self.stem_channels));
+        let mut n = 0;
+        for stage in &self.stages {
+            for b in 0..stage.blocks {
+                if b == 0 {
+                    stride *= stage.stride;
+                }
+                n += 1;
+                if stride == 4 {
+                    tap = Some((n, stage.channels));
+                }
+            }
+        }
+        tap
     }
 
     /// Checks the invariants the network and the model contract rely on.
@@ -258,6 +306,21 @@ impl NetConfig {
         if self.std.iter().any(|s| !(s.is_finite() && *s > 0.0)) {
             return bad("std must be positive".into());
         }
+        if self.refine_channels > 0 {
+            if self.fine_tap().is_none() {
+                return bad("mask refinement needs a trunk activation at stride 4".into());
+            }
+            if self.mask_size != 4 * self.cells() {
+                return bad(format!(
+                    "with mask refinement mask_size must be 4·k = {}, got {}",
+                    4 * self.cells(),
+                    self.mask_size
+                ));
+            }
+            if self.refine_hidden == 0 {
+                return bad("refine_hidden must be positive with refinement".into());
+            }
+        }
         Ok(())
     }
 }
@@ -300,6 +363,30 @@ mod tests {
         let mut c = NetConfig::tiny();
         c.window = 40;
         assert!(c.validate().is_err());
+    }
+
+    #[test]
+    fn fine_tap_is_the_last_stride_4_activation() {
+        // fast: stem /2, first stage /2 → its block; paper: stem /2 + pool → stage 1's 2 blocks;
+        // tiny: stem /2 + pool, then /2 at once → the pool output.
+        assert_eq!(NetConfig::fast().fine_tap(), Some((1, 32)));
+        assert_eq!(NetConfig::paper().fine_tap(), Some((2, 64)));
+        assert_eq!(NetConfig::tiny().fine_tap(), Some((0, 4)));
+        let mut c = NetConfig::tiny();
+        c.mask_size = 10;
+        assert!(c.validate().is_err(), "refinement needs M = 4k");
+        c.refine_channels = 0;
+        c.validate().unwrap();
+    }
+
+    #[test]
+    fn configs_without_refinement_fields_still_load() {
+        let mut v = serde_json::to_value(NetConfig::fast()).unwrap();
+        let o = v.as_object_mut().unwrap();
+        o.remove("refine_channels");
+        o.remove("refine_hidden");
+        let back: NetConfig = serde_json::from_value(v).unwrap();
+        assert_eq!(back.refine_channels, 0);
     }
 
     #[test]

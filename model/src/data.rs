@@ -17,6 +17,12 @@
 //! "Near-positive" (rejected as a negative): the object's centre within `neg_shift` in L1 and
 //! its size within `2^wrong_scale.0` of the canonical size. The mask target of a positive is
 //! the object's mask sampled on an M×M grid over the central window.
+//!
+//! Augmentation, drawn per crop ([`Augment`]): horizontal flips and transposes (together the
+//! four rotations-with-flips that keep the crop square), brightness, and colour: a random
+//! permutation of the RGB channels, a per-channel gain and a saturation change. A model
+//! trained on the sim's 36 training objects without colour changes reached AP@0.5 0.78 on
+//! training images and 0.27 on the unseen test objects: it learned the objects' colours.
 
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -292,6 +298,51 @@ pub struct SamplingConfig {
     pub flip: bool,
     /// Brightness jitter: pixel values are scaled by U(1 − b, 1 + b).
     pub brightness: f32,
+    /// Random transposes (with `flip`: rotations by 90°).
+    #[serde(default)]
+    pub transpose: bool,
+    /// Random permutations of the RGB channels.
+    #[serde(default)]
+    pub channel_shuffle: bool,
+    /// Per-channel gain jitter: channel c is scaled by U(1 − g, 1 + g).
+    #[serde(default)]
+    pub colour_gain: f32,
+    /// Saturation jitter: pixels move away from (or toward) their grey value by a factor
+    /// U(1 − s, 1 + s).
+    #[serde(default)]
+    pub saturation: f32,
+}
+
+/// The augmentation of one crop (see the module notes), applied identically to its mask.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Augment {
+    /// Mirror left-right (after the transpose).
+    pub flip: bool,
+    /// Swap rows and columns.
+    pub transpose: bool,
+    /// Output channel c takes input channel `perm[c]`.
+    pub perm: [usize; 3],
+    /// Per output channel gain (brightness included).
+    pub gain: [f32; 3],
+    /// Saturation factor (1 = unchanged, 0 = grey).
+    pub saturation: f32,
+}
+
+impl Augment {
+    /// No change.
+    pub const NONE: Augment = Augment {
+        flip: false,
+        transpose: false,
+        perm: [0, 1, 2],
+        gain: [1.0; 3],
+        saturation: 1.0,
+    };
+
+    /// Where sample (v, u) of a side×side grid lands: (row, column).
+    fn place(&self, v: usize, u: usize, side: usize) -> (usize, usize) {
+        let (r, c) = if self.transpose { (u, v) } else { (v, u) };
+        (r, if self.flip { side - 1 - c } else { c })
+    }
 }
 
 impl Default for SamplingConfig {
@@ -305,6 +356,10 @@ impl Default for SamplingConfig {
             hard_fraction: 0.5,
             flip: true,
             brightness: 0.1,
+            transpose: true,
+            channel_shuffle: true,
+            colour_gain: 0.2,
+            saturation: 0.5,
         }
     }
 }
@@ -514,19 +569,8 @@ impl Sampler {
             } else {
                 self.negative()
             };
-            let flip = self.cfg.flip && self.rng.random_bool(0.5);
-            let gain = 1.0
-                + self
-                    .rng
-                    .random_range(-self.cfg.brightness..=self.cfg.brightness);
-            render_crop(
-                self.data.image(img),
-                &w,
-                &self.net,
-                flip,
-                gain,
-                &mut out.images,
-            );
+            let aug = self.augment();
+            render_crop(self.data.image(img), &w, &self.net, &aug, &mut out.images);
             out.labels.push(if positive { 1.0 } else { 0.0 });
             if kind == BatchKind::Mask {
                 let obj = obj.expect("mask batches hold positives only; this is a bug");
@@ -534,12 +578,43 @@ impl Sampler {
                     &self.data.image(img).objects[obj],
                     &w,
                     &self.net,
-                    flip,
+                    &aug,
                     &mut out.masks,
                 );
             }
         }
         out
+    }
+
+    /// Draws one crop's augmentation.
+    fn augment(&mut self) -> Augment {
+        let cfg = &self.cfg;
+        let flip = cfg.flip && self.rng.random_bool(0.5);
+        let transpose = cfg.transpose && self.rng.random_bool(0.5);
+        let mut perm = [0, 1, 2];
+        if cfg.channel_shuffle {
+            // Fisher–Yates over the three channels.
+            for i in (1..3).rev() {
+                perm.swap(i, self.rng.random_range(0..=i));
+            }
+        }
+        let mut jitter = |r: f32| {
+            if r > 0.0 {
+                1.0 + self.rng.random_range(-r..=r)
+            } else {
+                1.0
+            }
+        };
+        let brightness = jitter(cfg.brightness);
+        let gain = [0; 3].map(|_| brightness * jitter(cfg.colour_gain));
+        let saturation = jitter(cfg.saturation);
+        Augment {
+            flip,
+            transpose,
+            perm,
+            gain,
+            saturation,
+        }
     }
 
     fn negative(&mut self) -> (usize, Window, Option<usize>) {
@@ -571,13 +646,12 @@ impl Sampler {
 }
 
 /// Appends the `[3, crop, crop]` planes of window `w` (with context) to `out`: bilinear
-/// samples of the image, the image mean outside it, mirrored when `flip`, scaled by `gain`.
+/// samples of the image, the image mean outside it, transformed by `aug`.
 pub fn render_crop(
     img: &TrainImage,
     w: &Window,
     net: &NetConfig,
-    flip: bool,
-    gain: f32,
+    aug: &Augment,
     out: &mut Vec<f32>,
 ) {
     let crop = net.crop();
@@ -604,20 +678,24 @@ pub fn render_crop(
             let x0 = x.floor();
             let fx = (x - x0) as f32;
             let x0 = x0 as i64;
-            let col = if flip { crop - 1 - u } else { u };
-            for c in 0..3 {
+            let (row, col) = aug.place(v, u, crop);
+            let rgb = [0, 1, 2].map(|c| {
                 let top = fetch(x0, y0, c) * (1.0 - fx) + fetch(x0 + 1, y0, c) * fx;
                 let bot = fetch(x0, y0 + 1, c) * (1.0 - fx) + fetch(x0 + 1, y0 + 1, c) * fx;
-                let val = (top * (1.0 - fy) + bot * fy) * gain;
-                out[start + c * plane + v * crop + col] = val.clamp(0.0, 1.0);
+                top * (1.0 - fy) + bot * fy
+            });
+            let grey = (rgb[0] + rgb[1] + rgb[2]) / 3.0;
+            for c in 0..3 {
+                let val = grey + (rgb[aug.perm[c]] - grey) * aug.saturation;
+                out[start + c * plane + row * crop + col] = (val * aug.gain[c]).clamp(0.0, 1.0);
             }
         }
     }
 }
 
 /// Appends the M×M mask target of `obj` over the central window of `w` to `out` (nearest
-/// sample at each cell centre, mirrored when `flip`).
-pub fn render_mask(obj: &Instance, w: &Window, net: &NetConfig, flip: bool, out: &mut Vec<u8>) {
+/// sample at each cell centre, placed as `aug` places the crop's pixels).
+pub fn render_mask(obj: &Instance, w: &Window, net: &NetConfig, aug: &Augment, out: &mut Vec<u8>) {
     let m = net.mask_size;
     let win = net.window as f64;
     let start = out.len();
@@ -628,8 +706,8 @@ pub fn render_mask(obj: &Instance, w: &Window, net: &NetConfig, flip: bool, out:
         for q in 0..m {
             let wx = (q as f64 + 0.5) * win / m as f64 - win / 2.0;
             let x = (w.cx + wx / w.f).floor() as i64;
-            let col = if flip { m - 1 - q } else { q };
-            out[start + p * m + col] = u8::from(obj.contains(x, y));
+            let (row, col) = aug.place(p, q, m);
+            out[start + row * m + col] = u8::from(obj.contains(x, y));
         }
     }
 }
@@ -852,6 +930,96 @@ mod tests {
     }
 
     #[test]
+    fn augmentation_moves_crop_and_mask_together() {
+        let net = NetConfig::tiny();
+        let mut rng = ChaCha8Rng::seed_from_u64(9);
+        let (rgb, masks) = synthetic::image(90, 70, 2, &mut rng);
+        let img = TrainImage::new("x", rgb, &masks);
+        let obj = &img.objects[0];
+        let w = Window {
+            cx: 40.3,
+            cy: 33.7,
+            f: 0.9,
+        };
+        let (crop, m) = (net.crop(), net.mask_size);
+        let plane = crop * crop;
+        let (mut base, mut base_mask) = (Vec::new(), Vec::new());
+        render_crop(&img, &w, &net, &Augment::NONE, &mut base);
+        render_mask(obj, &w, &net, &Augment::NONE, &mut base_mask);
+        assert!(base_mask.contains(&1) && base_mask.contains(&0));
+        for (flip, transpose) in [(true, false), (false, true), (true, true)] {
+            let aug = Augment {
+                flip,
+                transpose,
+                perm: [2, 0, 1],
+                ..Augment::NONE
+            };
+            let (mut got, mut got_mask) = (Vec::new(), Vec::new());
+            render_crop(&img, &w, &net, &aug, &mut got);
+            render_mask(obj, &w, &net, &aug, &mut got_mask);
+            for v in 0..crop {
+                for u in 0..crop {
+                    let (r, c) = aug.place(v, u, crop);
+                    for ch in 0..3 {
+                        let want = base[aug.perm[ch] * plane + v * crop + u];
+                        assert_eq!(got[ch * plane + r * crop + c], want);
+                    }
+                }
+            }
+            for p in 0..m {
+                for q in 0..m {
+                    let (r, c) = aug.place(p, q, m);
+                    assert_eq!(got_mask[r * m + c], base_mask[p * m + q]);
+                }
+            }
+            assert_ne!(got_mask, base_mask, "{flip} {transpose}: the mask moved");
+        }
+        // Saturation 0 is grey; a gain scales its channel.
+        let grey = Augment {
+            saturation: 0.0,
+            gain: [1.0, 0.5, 1.0],
+            ..Augment::NONE
+        };
+        let mut got = Vec::new();
+        render_crop(&img, &w, &net, &grey, &mut got);
+        for i in 0..plane {
+            let g = (base[i] + base[plane + i] + base[2 * plane + i]) / 3.0;
+            assert!((got[i] - g).abs() < 1e-6);
+            assert!((got[plane + i] - 0.5 * g).abs() < 1e-6);
+        }
+    }
+
+    #[test]
+    fn sampled_augmentations_stay_in_range() {
+        let net = NetConfig::tiny();
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let images = (0..2)
+            .map(|i| {
+                let (img, masks) = synthetic::image(80, 64, 2, &mut rng);
+                TrainImage::new(format!("{i}"), img, &masks)
+            })
+            .collect();
+        let set = Arc::new(TrainSet::from_images("aug", images));
+        let cfg = SamplingConfig::default();
+        let mut sampler = Sampler::new(set, &net, &cfg, 1).unwrap();
+        let mut perms = std::collections::HashSet::new();
+        for _ in 0..200 {
+            let a = sampler.augment();
+            let mut sorted = a.perm;
+            sorted.sort_unstable();
+            assert_eq!(sorted, [0, 1, 2]);
+            perms.insert(a.perm);
+            let lo = (1.0 - cfg.brightness) * (1.0 - cfg.colour_gain);
+            let hi = (1.0 + cfg.brightness) * (1.0 + cfg.colour_gain);
+            assert!(a.gain.iter().all(|g| (lo..=hi).contains(g)));
+            assert!((1.0 - cfg.saturation..=1.0 + cfg.saturation).contains(&a.saturation));
+        }
+        assert_eq!(perms.len(), 6, "every channel order is drawn");
+        let batch = sampler.batch(BatchKind::Mask, 4);
+        assert!(batch.images.iter().all(|v| (0.0..=1.0).contains(v)));
+    }
+
+    #[test]
     fn identity_window_reproduces_the_image() {
         let net = NetConfig::tiny();
         let mut rng = ChaCha8Rng::seed_from_u64(5);
@@ -864,7 +1032,7 @@ mod tests {
             f: 1.0,
         };
         let mut out = Vec::new();
-        render_crop(&img, &w, &net, false, 1.0, &mut out);
+        render_crop(&img, &w, &net, &Augment::NONE, &mut out);
         let plane = net.crop() * net.crop();
         for (i, p) in rgb.pixels().enumerate() {
             assert!((out[i] - f32::from(p.0[0]) / 255.0).abs() < 1e-6);

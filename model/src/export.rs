@@ -4,6 +4,10 @@
 //! - `trunk.onnx`: `image` f32 [1,3,H,W] (symbolic H, W; RGB in [0,1], normalisation inside)
 //!   → `features` f32 [1,C,H/16,W/16] and `score` f32 [1,1,H/16−k+1,W/16−k+1] (logits);
 //! - `mask.onnx`: `window` f32 [N,C,k,k] (symbolic N) → `mask` f32 [N,1,M,M] (logits).
+//!
+//! A model whose mask head refines (`refine_channels` F > 0) has one more trunk output,
+//! `fine` f32 [1,F,H/4,W/4], and one more mask input, `fine` f32 [N,F,M,M] (the window's
+//! crop of it, M = 4k).
 
 use std::path::Path;
 
@@ -297,7 +301,23 @@ pub fn trunk_model(net: &Net) -> Result<ModelProto, ModelError> {
         ];
         x = g.node("MaxPool", vec![x], attrs, None);
     }
-    for block in &net.blocks {
+    let tap = if net.fine.is_some() {
+        cfg.fine_tap().map(|(n, _)| n)
+    } else {
+        None
+    };
+    let mut fine = None;
+    let mut fine_of = |g: &mut Builder, x: &str| -> Result<(), ModelError> {
+        if let Some(conv) = &net.fine {
+            let y = g.conv(x.to_string(), conv_spec(conv)?, None);
+            fine = Some(g.relu(y, Some("fine")));
+        }
+        Ok(())
+    };
+    if tap == Some(0) {
+        fine_of(&mut g, &x)?;
+    }
+    for (i, block) in net.blocks.iter().enumerate() {
         let shortcut = match &block.down {
             Some(down) => g.conv(x.clone(), folded(down)?, None),
             None => x.clone(),
@@ -307,6 +327,9 @@ pub fn trunk_model(net: &Net) -> Result<ModelProto, ModelError> {
         let y = g.conv(y, folded(&block.conv2)?, None);
         let y = g.node("Add", vec![y, shortcut], vec![], None);
         x = g.relu(y, None);
+        if tap == Some(i + 1) {
+            fine_of(&mut g, &x)?;
+        }
     }
     let f = g.conv(x, conv_spec(&net.reduce)?, None);
     let features = g.relu(f, Some("features"));
@@ -321,6 +344,27 @@ pub fn trunk_model(net: &Net) -> Result<ModelProto, ModelError> {
         }
     }
     let c = cfg.feature_channels;
+    let mut outputs = vec![
+        value_info(
+            "features",
+            &[Dim::Fixed(1), Dim::Fixed(c), Dim::Unknown, Dim::Unknown],
+        ),
+        value_info(
+            "score",
+            &[Dim::Fixed(1), Dim::Fixed(1), Dim::Unknown, Dim::Unknown],
+        ),
+    ];
+    if fine.is_some() {
+        outputs.push(value_info(
+            "fine",
+            &[
+                Dim::Fixed(1),
+                Dim::Fixed(cfg.refine_channels),
+                Dim::Unknown,
+                Dim::Unknown,
+            ],
+        ));
+    }
     Ok(g.finish(
         "commonfate_trunk",
         vec![value_info(
@@ -332,16 +376,7 @@ pub fn trunk_model(net: &Net) -> Result<ModelProto, ModelError> {
                 Dim::Symbol("W"),
             ],
         )],
-        vec![
-            value_info(
-                "features",
-                &[Dim::Fixed(1), Dim::Fixed(c), Dim::Unknown, Dim::Unknown],
-            ),
-            value_info(
-                "score",
-                &[Dim::Fixed(1), Dim::Fixed(1), Dim::Unknown, Dim::Unknown],
-            ),
-        ],
+        outputs,
     ))
 }
 
@@ -361,18 +396,45 @@ pub fn mask_model(net: &Net) -> Result<ModelProto, ModelError> {
     let x = g.gemm(x, &net.mask_fc1, None)?;
     let x = g.gemm(x, &net.mask_fc2, None)?;
     let shape = g.constant_i64("mask_shape", vec![-1, 1, m as i64, m as i64]);
-    g.node("Reshape", vec![x, shape], vec![], Some("mask"));
+    let mut inputs = vec![value_info(
+        "window",
+        &[
+            Dim::Symbol("N"),
+            Dim::Fixed(c),
+            Dim::Fixed(k),
+            Dim::Fixed(k),
+        ],
+    )];
+    match (&net.refine1, &net.refine2) {
+        (Some(r1), Some(r2)) => {
+            let coarse = g.node("Reshape", vec![x, shape], vec![], None);
+            let x = g.node(
+                "Concat",
+                vec![coarse.clone(), "fine".into()],
+                vec![attr_int("axis", 1)],
+                None,
+            );
+            let h = g.conv(x, conv_spec(r1)?, None);
+            let h = g.relu(h, None);
+            let r = g.conv(h, conv_spec(r2)?, None);
+            g.node("Add", vec![coarse, r], vec![], Some("mask"));
+            inputs.push(value_info(
+                "fine",
+                &[
+                    Dim::Symbol("N"),
+                    Dim::Fixed(cfg.refine_channels),
+                    Dim::Fixed(m),
+                    Dim::Fixed(m),
+                ],
+            ));
+        }
+        _ => {
+            g.node("Reshape", vec![x, shape], vec![], Some("mask"));
+        }
+    }
     Ok(g.finish(
         "commonfate_mask",
-        vec![value_info(
-            "window",
-            &[
-                Dim::Symbol("N"),
-                Dim::Fixed(c),
-                Dim::Fixed(k),
-                Dim::Fixed(k),
-            ],
-        )],
+        inputs,
         vec![value_info(
             "mask",
             &[

@@ -1,13 +1,15 @@
 //! The burn network: a residual trunk to stride 16, a shared 1×1 reduction to C channels,
 //! a score head (a k×k "valid" conv ≡ an FC over the window, 1×1 convs, one logit) and a mask
-//! head (FC from the k×k×C window → hidden → M² logits). It computes exactly the graphs of the
-//! model contract (`trunk.onnx`: image → features, score; `mask.onnx`: window → mask), so the
+//! head (FC from the k×k×C window → hidden → M² logits, optionally refined by two 3×3 convs
+//! over those logits and the window's stride-4 `fine` features, see
+//! [`NetConfig::refine_channels`]). It computes exactly the graphs of the model contract
+//! (`trunk.onnx`: image → features, score[, fine]; `mask.onnx`: window[, fine] → mask), so the
 //! exporter in [`crate::export`] mirrors it layer by layer and the parity test compares them.
 
 use burn::module::Module;
 use burn::nn::conv::{Conv2d, Conv2dConfig};
 use burn::nn::pool::{MaxPool2d, MaxPool2dConfig};
-use burn::nn::{BatchNorm, BatchNormConfig, Linear, LinearConfig, PaddingConfig2d};
+use burn::nn::{BatchNorm, BatchNormConfig, Initializer, Linear, LinearConfig, PaddingConfig2d};
 use burn::tensor::activation::relu;
 use burn::tensor::{Device, Tensor, TensorData};
 
@@ -90,6 +92,13 @@ pub struct Net {
     pub mask_fc1: Linear,
     /// Mask head output FC to M² logits.
     pub mask_fc2: Linear,
+    /// 1×1 conv (+relu) from the last stride-4 activation to the `fine` features.
+    pub fine: Option<Conv2d>,
+    /// Refinement: 3×3 conv over [FC logits, fine features] (+relu).
+    pub refine1: Option<Conv2d>,
+    /// Refinement: 3×3 conv to the logit correction (zero-initialised: training starts from
+    /// the FC head alone).
+    pub refine2: Option<Conv2d>,
     /// The configuration (not a parameter, not recorded).
     #[module(skip)]
     pub config: NetConfig,
@@ -135,6 +144,26 @@ impl Net {
         let m = config.mask_size;
         let mask_fc1 = LinearConfig::new(c * k * k, config.mask_hidden).init(device);
         let mask_fc2 = LinearConfig::new(config.mask_hidden, m * m).init(device);
+        let (mut fine, mut refine1, mut refine2) = (None, None, None);
+        if config.refine_channels > 0 {
+            let (_, tap_channels) = config.fine_tap().ok_or_else(|| {
+                ModelError::Config("mask refinement needs a trunk activation at stride 4".into())
+            })?;
+            let (f, r) = (config.refine_channels, config.refine_hidden);
+            let same = PaddingConfig2d::Explicit(1, 1, 1, 1);
+            fine = Some(Conv2dConfig::new([tap_channels, f], [1, 1]).init(device));
+            refine1 = Some(
+                Conv2dConfig::new([1 + f, r], [3, 3])
+                    .with_padding(same.clone())
+                    .init(device),
+            );
+            refine2 = Some(
+                Conv2dConfig::new([r, 1], [3, 3])
+                    .with_padding(same)
+                    .with_initializer(Initializer::Zeros)
+                    .init(device),
+            );
+        }
         Ok(Self {
             stem,
             pool,
@@ -143,6 +172,9 @@ impl Net {
             score,
             mask_fc1,
             mask_fc2,
+            fine,
+            refine1,
+            refine2,
             config: config.clone(),
         })
     }
@@ -155,7 +187,17 @@ impl Net {
     /// Image `[B,3,H,W]` (RGB in [0,1]) → features `[B,C,H/16,W/16]` (after the shared 1×1
     /// reduction and its relu), normalisation included — `trunk.onnx`'s `features`.
     pub fn features(&self, image: Tensor<4>) -> Tensor<4> {
+        self.trunk(image, false).0
+    }
+
+    /// Image → (`features`, `fine`): the trunk with, when the mask head refines and `want_fine`,
+    /// the stride-4 features `[B,F,H/4,W/4]` — `trunk.onnx`'s `fine`.
+    pub fn trunk(&self, image: Tensor<4>, want_fine: bool) -> (Tensor<4>, Option<Tensor<4>>) {
         let cfg = self.config();
+        let tap = match (&self.fine, want_fine) {
+            (Some(_), true) => cfg.fine_tap().map(|(n, _)| n),
+            _ => None,
+        };
         let device = image.device();
         let mean = Tensor::<1>::from_data(TensorData::new(cfg.mean.to_vec(), [3]), &device)
             .reshape([1, 3, 1, 1]);
@@ -167,10 +209,18 @@ impl Net {
         if let Some(pool) = &self.pool {
             x = pool.forward(x);
         }
-        for block in &self.blocks {
-            x = block.forward(x);
+        let mut fine = None;
+        let fine_of = |x: &Tensor<4>| self.fine.as_ref().map(|c| relu(c.forward(x.clone())));
+        if tap == Some(0) {
+            fine = fine_of(&x);
         }
-        relu(self.reduce.forward(x))
+        for (i, block) in self.blocks.iter().enumerate() {
+            x = block.forward(x);
+            if tap == Some(i + 1) {
+                fine = fine_of(&x);
+            }
+        }
+        (relu(self.reduce.forward(x)), fine)
     }
 
     /// Features `[B,C,h,w]` → score logits `[B,1,h-k+1,w-k+1]` — `trunk.onnx`'s `score`.
@@ -186,28 +236,48 @@ impl Net {
         x
     }
 
-    /// Window features `[N,C,k,k]` → mask logits `[N,M²]` (row-major M×M).
-    pub fn mask_flat(&self, window: Tensor<4>) -> Tensor<2> {
+    /// Window features `[N,C,k,k]` (and, when the head refines, the window's fine features
+    /// `[N,F,M,M]`) → mask logits `[N,1,M,M]` — `mask.onnx`'s `mask`.
+    ///
+    /// # Panics
+    /// When the head refines and `fine` is `None`.
+    pub fn mask(&self, window: Tensor<4>, fine: Option<Tensor<4>>) -> Tensor<4> {
         let [n, c, kh, kw] = window.dims();
-        let x = window.reshape([n, c * kh * kw]);
-        self.mask_fc2.forward(self.mask_fc1.forward(x))
-    }
-
-    /// Window features `[N,C,k,k]` → mask logits `[N,1,M,M]` — `mask.onnx`'s `mask`.
-    pub fn mask(&self, window: Tensor<4>) -> Tensor<4> {
-        let n = window.dims()[0];
         let m = self.config().mask_size;
-        self.mask_flat(window).reshape([n, 1, m, m])
+        let x = window.reshape([n, c * kh * kw]);
+        let coarse = self
+            .mask_fc2
+            .forward(self.mask_fc1.forward(x))
+            .reshape([n, 1, m, m]);
+        match (&self.refine1, &self.refine2) {
+            (Some(r1), Some(r2)) => {
+                let fine = fine.expect("a refining mask head needs the window's fine features");
+                let h = relu(r1.forward(Tensor::cat(vec![coarse.clone(), fine], 1)));
+                coarse + r2.forward(h)
+            }
+            _ => coarse,
+        }
     }
 
     /// Training crops `[B,3,crop,crop]` (window plus context, see [`NetConfig::crop`]) →
     /// the features of the central window `[B,C,k,k]`.
     pub fn window_features(&self, crops: Tensor<4>) -> Tensor<4> {
+        self.window_trunk(crops, false).0
+    }
+
+    /// Training crops → the central window's features `[B,C,k,k]` and (when refining and
+    /// `want_fine`) its fine features `[B,F,4k,4k]`.
+    fn window_trunk(&self, crops: Tensor<4>, want_fine: bool) -> (Tensor<4>, Option<Tensor<4>>) {
         let cfg = self.config();
         let (k, ctx) = (cfg.cells(), cfg.context);
-        let f = self.features(crops);
+        let (f, fine) = self.trunk(crops, want_fine);
         let [b, c, _, _] = f.dims();
-        f.slice([0..b, 0..c, ctx..ctx + k, ctx..ctx + k])
+        let fine = fine.map(|t| {
+            let [b, fc, _, _] = t.dims();
+            let (lo, hi) = (4 * ctx, 4 * (ctx + k));
+            t.slice([0..b, 0..fc, lo..hi, lo..hi])
+        });
+        (f.slice([0..b, 0..c, ctx..ctx + k, ctx..ctx + k]), fine)
     }
 
     /// Training crops → score logit of the central window `[B]`.
@@ -218,7 +288,10 @@ impl Net {
 
     /// Training crops → mask logits of the central window `[B,M²]`.
     pub fn window_mask(&self, crops: Tensor<4>) -> Tensor<2> {
-        self.mask_flat(self.window_features(crops))
+        let b = crops.dims()[0];
+        let m = self.config().mask_size;
+        let (window, fine) = self.window_trunk(crops, true);
+        self.mask(window, fine).reshape([b, m * m])
     }
 
     /// Number of scalar parameters.
@@ -244,7 +317,15 @@ mod tests {
         let k = cfg.cells();
         assert_eq!(s.dims(), [1, 1, 4 - k + 1, 3 - k + 1]);
         let w = f.slice([0..1, 0..cfg.feature_channels, 0..k, 0..k]);
-        assert_eq!(net.mask(w).dims(), [1, 1, cfg.mask_size, cfg.mask_size]);
+        let (_, fine) = net.trunk(
+            Tensor::<4>::random([1, 3, 64, 48], Distribution::Uniform(0.0, 1.0), &device),
+            true,
+        );
+        let fine = fine.expect("tiny refines its masks");
+        assert_eq!(fine.dims(), [1, cfg.refine_channels, 16, 12]);
+        let m = cfg.mask_size;
+        let fw = fine.slice([0..1, 0..cfg.refine_channels, 0..m, 0..m]);
+        assert_eq!(net.mask(w, Some(fw)).dims(), [1, 1, m, m]);
         let crops = Tensor::<4>::random(
             [2, 3, cfg.crop(), cfg.crop()],
             Distribution::Uniform(0.0, 1.0),

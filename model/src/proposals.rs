@@ -507,6 +507,8 @@ impl ProposalEngine {
 
         let k = g.cells;
         let per = g.channels * k * k;
+        let (m, f) = (g.mask_size, g.fine_channels);
+        let fine_per = f * m * m;
         let threshold = logit(options.mask_threshold);
         let image_area = f64::from(width) * f64::from(height);
         let mut kept: Vec<LocalMask> = Vec::new();
@@ -517,25 +519,29 @@ impl ProposalEngine {
             }
             let t = Instant::now();
             let mut batch = vec![0f32; chunk.len() * per];
+            let mut fine = vec![0f32; chunk.len() * fine_per];
             for (n, cand) in chunk.iter().enumerate() {
-                crop_window(
-                    &outputs[cand.scale_ix],
-                    cand.row,
-                    cand.col,
-                    k,
-                    &mut batch[n * per..(n + 1) * per],
-                );
+                let out = &outputs[cand.scale_ix];
+                let map = (out.channels, out.fh, out.fw);
+                let dst = &mut batch[n * per..(n + 1) * per];
+                crop(&out.features, map, cand.row, cand.col, k, dst);
+                if f > 0 {
+                    // Stride-4 cells: the window starting at feature cell (row, col) starts
+                    // at fine cell (4·row, 4·col) and spans M = 4k of them.
+                    let map = (f, 4 * out.fh, 4 * out.fw);
+                    let dst = &mut fine[n * fine_per..(n + 1) * fine_per];
+                    crop(&out.fine, map, 4 * cand.row, 4 * cand.col, m, dst);
+                }
             }
             timings.select_ms += ms(t);
             let t = Instant::now();
             let logits = self
                 .runtime
-                .run_mask(&batch, chunk.len(), options.mask_batch)?;
+                .run_mask(&batch, &fine, chunk.len(), options.mask_batch)?;
             timings.mask_ms += ms(t);
             timings.masks_run += chunk.len();
 
             let t = Instant::now();
-            let m = g.mask_size;
             for (n, cand) in chunk.iter().enumerate() {
                 let input = &inputs[cand.scale_ix];
                 let Some(local) = paste(
@@ -603,14 +609,22 @@ fn ms(t: Instant) -> f64 {
     t.elapsed().as_secs_f64() * 1e3
 }
 
-/// Copies the k×k feature cells of window (row, col) into `out` as [C, k, k].
-fn crop_window(out: &TrunkOutput, row: usize, col: usize, k: usize, dst: &mut [f32]) {
-    let plane = out.fh * out.fw;
-    for c in 0..out.channels {
-        for a in 0..k {
-            let src = c * plane + (row + a) * out.fw + col;
-            let d = (c * k + a) * k;
-            dst[d..d + k].copy_from_slice(&out.features[src..src + k]);
+/// Copies the side×side cells starting at (row, col) of a `(channels, h, w)` row-major map
+/// into `dst` as [channels, side, side].
+fn crop(
+    map: &[f32],
+    (channels, h, w): (usize, usize, usize),
+    row: usize,
+    col: usize,
+    side: usize,
+    dst: &mut [f32],
+) {
+    debug_assert!(row + side <= h && col + side <= w);
+    for c in 0..channels {
+        for a in 0..side {
+            let src = (c * h + row + a) * w + col;
+            let d = (c * side + a) * side;
+            dst[d..d + side].copy_from_slice(&map[src..src + side]);
         }
     }
 }

@@ -99,6 +99,9 @@ pub struct Geometry {
     pub channels: usize,
     /// Side M of the mask head output.
     pub mask_size: usize,
+    /// Channels F of the trunk's stride-4 `fine` output and the mask head's second input
+    /// (0: the mask head takes the window features alone).
+    pub fine_channels: usize,
     /// Scales the proposal engine scans.
     pub scales: Vec<f64>,
 }
@@ -132,6 +135,10 @@ pub struct TrunkOutput {
     pub sh: usize,
     /// Score map width.
     pub sw: usize,
+    /// `fine` as [F, 4·fh, 4·fw] (empty when the model does not refine its masks).
+    pub fine: Vec<f32>,
+    /// F (0 when the model does not refine its masks).
+    pub fine_channels: usize,
 }
 
 type Plan = Arc<TypedRunnableModel>;
@@ -144,8 +151,8 @@ pub struct ModelRuntime {
     config: NetConfig,
     geometry: Geometry,
     trunk: TypedModel,
-    /// Output index of `features` and `score` in the trunk graph.
-    trunk_outputs: (usize, usize),
+    /// Output index of `features`, `score` and (when refining) `fine` in the trunk graph.
+    trunk_outputs: (usize, usize, Option<usize>),
     mask: TypedModel,
     /// Threads: scales run at once by [`ModelRuntime::run_trunks`], matmul threads of the mask plans.
     threads: usize,
@@ -293,12 +300,20 @@ impl ModelRuntime {
                 "mask_size and feature_channels must be positive".into(),
             ));
         }
+        if config.refine_channels > 0 && config.mask_size != 4 * (config.window / STRIDE) {
+            return Err(RuntimeError::Config(format!(
+                "a refining mask head needs mask_size = 4·k = {}, found {}",
+                4 * (config.window / STRIDE),
+                config.mask_size
+            )));
+        }
         let geometry = Geometry {
             window: config.window,
             stride: STRIDE,
             cells: config.window / STRIDE,
             channels: config.feature_channels,
             mask_size: config.mask_size,
+            fine_channels: config.refine_channels,
             scales: config.scales.clone(),
         };
         let trunk = typed_model(TRUNK_FILE, trunk_onnx)?;
@@ -333,8 +348,11 @@ impl ModelRuntime {
     }
 
     /// Checks the trunk's input and outputs against the contract and returns the output
-    /// indices of `features` and `score`.
-    fn check_trunk(trunk: &TypedModel, g: &Geometry) -> Result<(usize, usize), RuntimeError> {
+    /// indices of `features`, `score` and (when the geometry refines) `fine`.
+    fn check_trunk(
+        trunk: &TypedModel,
+        g: &Geometry,
+    ) -> Result<(usize, usize, Option<usize>), RuntimeError> {
         let bad = |message: String| RuntimeError::Graph {
             file: TRUNK_FILE,
             message,
@@ -352,10 +370,12 @@ impl ModelRuntime {
         let outputs = trunk.output_outlets().map_err(graph_err(TRUNK_FILE))?;
         let mut features = None;
         let mut score = None;
+        let mut fine = None;
         for (ix, outlet) in outputs.iter().enumerate() {
             match trunk.outlet_label(*outlet) {
                 Some("features") => features = Some(ix),
                 Some("score") => score = Some(ix),
+                Some("fine") => fine = Some(ix),
                 _ => {}
             }
         }
@@ -373,7 +393,22 @@ impl ModelRuntime {
         if s.len() != 4 || !dim_is(&s[1], 1) {
             return Err(bad(format!("`score` should be [1,1,h,w], found {s:?}")));
         }
-        Ok((features, score))
+        if g.fine_channels == 0 {
+            return Ok((features, score, None));
+        }
+        let Some(fine) = fine else {
+            return Err(bad(
+                "config.json asks for mask refinement but there is no output `fine`".into(),
+            ));
+        };
+        let f = output_dims(trunk, fine, TRUNK_FILE)?;
+        if f.len() != 4 || !dim_is(&f[1], g.fine_channels) {
+            return Err(bad(format!(
+                "`fine` should be [1,{},H/4,W/4], found {f:?}",
+                g.fine_channels
+            )));
+        }
+        Ok((features, score, Some(fine)))
     }
 
     fn check_mask(mask: &TypedModel, g: &Geometry) -> Result<(), RuntimeError> {
@@ -383,7 +418,8 @@ impl ModelRuntime {
         };
         let input = input_dims(mask, MASK_FILE)?;
         let want = [g.channels, g.cells, g.cells];
-        if mask.inputs.len() != 1
+        let inputs = if g.fine_channels > 0 { 2 } else { 1 };
+        if mask.inputs.len() != inputs
             || input.len() != 4
             || input[1..]
                 .iter()
@@ -394,6 +430,26 @@ impl ModelRuntime {
                 "expected one input `window` [N,{},{},{}], found {input:?}",
                 g.channels, g.cells, g.cells
             )));
+        }
+        if g.fine_channels > 0 {
+            let fine = mask
+                .outlet_fact(mask.inputs[1])
+                .map_err(graph_err(MASK_FILE))?
+                .shape
+                .to_tvec();
+            let m = g.mask_size;
+            let want = [g.fine_channels, m, m];
+            if fine.len() != 4
+                || fine[1..]
+                    .iter()
+                    .zip(want)
+                    .any(|(d, w)| d.to_i64().ok() != Some(w as i64))
+            {
+                return Err(bad(format!(
+                    "expected a second input `fine` [N,{},{m},{m}], found {fine:?}",
+                    g.fine_channels
+                )));
+            }
         }
         if mask.outputs.len() != 1 {
             return Err(bad("expected one output `mask`".into()));
@@ -563,7 +619,7 @@ impl ModelRuntime {
         let outputs = plan
             .run(tvec!(input.into_tvalue()))
             .map_err(run_err(TRUNK_FILE))?;
-        let (fi, si) = self.trunk_outputs;
+        let (fi, si, fine_ix) = self.trunk_outputs;
         let (fh, fw) = (height / STRIDE, width / STRIDE);
         let (sh, sw) = (fh + 1 - g.cells, fw + 1 - g.cells);
         let features = Self::take(
@@ -573,6 +629,15 @@ impl ModelRuntime {
             "features",
         )?;
         let score = Self::take(&outputs[si], &[1, 1, sh, sw], TRUNK_FILE, "score")?;
+        let fine = match fine_ix {
+            Some(ix) => Self::take(
+                &outputs[ix],
+                &[1, g.fine_channels, height / 4, width / 4],
+                TRUNK_FILE,
+                "fine",
+            )?,
+            None => Vec::new(),
+        };
         Ok(TrunkOutput {
             features,
             channels: g.channels,
@@ -581,15 +646,19 @@ impl ModelRuntime {
             score,
             sh,
             sw,
+            fine,
+            fine_channels: g.fine_channels,
         })
     }
 
-    /// Runs the mask head on `n` windows given as [n, C, k, k] row-major, returning the mask
-    /// logits as [n, M, M]. Batches are padded to a multiple of `pad_to` (≥ 1) so a handful
-    /// of plans serve every request.
+    /// Runs the mask head on `n` windows given as [n, C, k, k] row-major (and, for a model
+    /// that refines its masks, their fine features as [n, F, M, M]; empty otherwise),
+    /// returning the mask logits as [n, M, M]. Batches are padded to a multiple of `pad_to`
+    /// (≥ 1) so a handful of plans serve every request.
     pub fn run_mask(
         &self,
         windows: &[f32],
+        fine: &[f32],
         n: usize,
         pad_to: usize,
     ) -> Result<Vec<f32>, RuntimeError> {
@@ -604,24 +673,35 @@ impl ModelRuntime {
                 g.cells
             )));
         }
+        let m = g.mask_size;
+        let fine_per = g.fine_channels * m * m;
+        if fine.len() != n * fine_per {
+            return Err(RuntimeError::Input(format!(
+                "fine buffer has {} values, expected {n}×{}×{m}×{m}",
+                fine.len(),
+                g.fine_channels
+            )));
+        }
         if n == 0 {
             return Ok(Vec::new());
         }
         let batch = n.div_ceil(pad_to.max(1)) * pad_to.max(1);
         let plan = self.mask_plan(batch)?;
-        let mut input = Tensor::zero::<f32>(&[batch, g.channels, g.cells, g.cells])
-            .map_err(run_err(MASK_FILE))?;
-        input
-            .try_as_plain_ram_mut()
-            .and_then(|mut v| {
-                v.as_slice_mut::<f32>()
-                    .map(|s| s[..windows.len()].copy_from_slice(windows))
-            })
-            .map_err(run_err(MASK_FILE))?;
-        let outputs = plan
-            .run(tvec!(input.into_tvalue()))
-            .map_err(run_err(MASK_FILE))?;
-        let m = g.mask_size;
+        let padded = |values: &[f32], shape: &[usize]| -> Result<TValue, RuntimeError> {
+            let mut t = Tensor::zero::<f32>(shape).map_err(run_err(MASK_FILE))?;
+            t.try_as_plain_ram_mut()
+                .and_then(|mut v| {
+                    v.as_slice_mut::<f32>()
+                        .map(|s| s[..values.len()].copy_from_slice(values))
+                })
+                .map_err(run_err(MASK_FILE))?;
+            Ok(t.into_tvalue())
+        };
+        let mut inputs = tvec!(padded(windows, &[batch, g.channels, g.cells, g.cells])?);
+        if g.fine_channels > 0 {
+            inputs.push(padded(fine, &[batch, g.fine_channels, m, m])?);
+        }
+        let outputs = plan.run(inputs).map_err(run_err(MASK_FILE))?;
         let mut logits = Self::take(&outputs[0], &[batch, 1, m, m], MASK_FILE, "mask")?;
         logits.truncate(n * m * m);
         Ok(logits)

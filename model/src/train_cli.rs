@@ -9,7 +9,7 @@ use clap::{Args, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
 
 use crate::config::NetConfig;
-use crate::data::{DataSource, Dataset};
+use crate::data::{DataSource, Dataset, SamplingConfig};
 use crate::loss::{MaskLoss, RslParams};
 use crate::train::{OptimizerKind, RunOptions, TrainConfig, train};
 
@@ -20,6 +20,15 @@ pub enum LossArg {
     Ce,
     /// Robust set loss.
     Rsl,
+}
+
+/// Augmentation choice on the command line.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum AugmentArg {
+    /// Flips, transposes, brightness, channel permutations, colour gains and saturation.
+    Full,
+    /// Horizontal flips and brightness only (the paper's).
+    Basic,
 }
 
 /// Optimizer choice on the command line.
@@ -90,6 +99,23 @@ pub struct TrainArgs {
     /// the window): smaller is smoother and cheaper.
     #[arg(long)]
     pub mask_size: Option<usize>,
+    /// Refine the masks with stride-4 trunk features of this many channels (0 = off: the
+    /// FC head alone, as in DeepMask). Sets the mask side M to 4·k (24 for the fast preset).
+    #[arg(long)]
+    pub refine: Option<usize>,
+    /// Width of the refinement's hidden 3×3 conv (default 16).
+    #[arg(long)]
+    pub refine_hidden: Option<usize>,
+    /// Crop augmentation: full (default; colour changes make unseen objects far less
+    /// foreign, see README) or basic (flips and brightness).
+    #[arg(long, value_enum, default_value = "full")]
+    pub augment: AugmentArg,
+    /// Override the width of the mask head's hidden FC.
+    #[arg(long)]
+    pub mask_hidden: Option<usize>,
+    /// Override the feature cells (16 px) of image context around every training crop.
+    #[arg(long)]
+    pub context: Option<usize>,
 }
 
 impl TrainArgs {
@@ -111,8 +137,19 @@ impl TrainArgs {
             OptimizerKind::Sgd => 0.02,
             OptimizerKind::Adamw => 1e-3,
         });
+        let mut sampling = SamplingConfig::default();
+        if self.augment == AugmentArg::Basic {
+            sampling = SamplingConfig {
+                transpose: false,
+                channel_shuffle: false,
+                colour_gain: 0.0,
+                saturation: 0.0,
+                ..sampling
+            };
+        }
         TrainConfig {
             steps: self.steps,
+            sampling,
             batch: self.batch,
             lr,
             warmup: self.warmup,
@@ -131,8 +168,26 @@ impl TrainArgs {
             cfg.window = w;
             cfg.object_size = (w as f64 * 2.0 / 3.0).round();
         }
+        if let Some(f) = self.refine {
+            cfg.refine_channels = f;
+            if f > 0 {
+                cfg.mask_size = 4 * cfg.cells();
+                if cfg.refine_hidden == 0 {
+                    cfg.refine_hidden = 16;
+                }
+            }
+        }
+        if let Some(h) = self.refine_hidden {
+            cfg.refine_hidden = h;
+        }
         if let Some(m) = self.mask_size {
             cfg.mask_size = m;
+        }
+        if let Some(h) = self.mask_hidden {
+            cfg.mask_hidden = h;
+        }
+        if let Some(c) = self.context {
+            cfg.context = c;
         }
         cfg.validate()?;
         Ok(cfg)

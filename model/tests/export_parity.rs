@@ -29,8 +29,7 @@ fn max_abs_diff(a: &[f32], b: &[f32]) -> f32 {
 }
 
 /// A tiny network with non-trivial weights and batch-norm statistics (a few training steps).
-fn trained_tiny() -> Net {
-    let cfg = NetConfig::tiny();
+fn trained_tiny(cfg: NetConfig) -> Net {
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
     let images = (0..3)
         .map(|i| {
@@ -55,8 +54,24 @@ fn trained_tiny() -> Net {
 
 #[test]
 fn tract_runs_the_exported_graphs_like_burn() {
-    let net = trained_tiny();
+    // tiny refines its masks with the stride-4 `fine` features.
+    assert!(NetConfig::tiny().refine_channels > 0);
+    check_parity(NetConfig::tiny());
+}
+
+#[test]
+fn tract_runs_the_exported_graphs_like_burn_without_refinement() {
+    check_parity(NetConfig {
+        refine_channels: 0,
+        refine_hidden: 0,
+        ..NetConfig::tiny()
+    });
+}
+
+fn check_parity(cfg: NetConfig) {
+    let net = trained_tiny(cfg);
     let cfg = net.config().clone();
+    let refine = cfg.refine_channels > 0;
     let dir = tempfile::tempdir().unwrap();
     export_onnx(&net, dir.path()).unwrap();
 
@@ -80,7 +95,8 @@ fn tract_runs_the_exported_graphs_like_burn() {
     for (h, w) in [(64usize, 80usize), (48, 48)] {
         let image = Tensor::<4>::random([1, 3, h, w], Distribution::Uniform(0.0, 1.0), &device);
         let pixels = image.to_data().try_to_vec::<f32>().unwrap();
-        let features = net.features(image);
+        let (features, fine) = net.trunk(image, true);
+        assert_eq!(fine.is_some(), refine);
         let score = net.score_map(features.clone());
         let burn_f = features.to_data().try_to_vec::<f32>().unwrap();
         let burn_s = score.to_data().try_to_vec::<f32>().unwrap();
@@ -89,6 +105,14 @@ fn tract_runs_the_exported_graphs_like_burn() {
         let out = trunk
             .run(tvec!(tract_onnx::prelude::Tensor::from(input).into()))
             .unwrap();
+        assert_eq!(out.len(), if refine { 3 } else { 2 });
+        if let Some(fine) = fine {
+            assert_eq!(out[2].shape(), fine.dims().as_slice());
+            assert_eq!(fine.dims(), [1, cfg.refine_channels, h / 4, w / 4]);
+            let burn = fine.to_data().try_to_vec::<f32>().unwrap();
+            let d = max_abs_diff(&burn, &values(&out[2]));
+            assert!(d <= 1e-4, "fine differs by {d}");
+        }
         assert_eq!(out[0].shape(), features.dims().as_slice());
         assert_eq!(out[1].shape(), score.dims().as_slice());
         let df = max_abs_diff(&burn_f, &values(&out[0]));
@@ -105,13 +129,26 @@ fn tract_runs_the_exported_graphs_like_burn() {
         &device,
     );
     let window_values = windows.to_data().try_to_vec::<f32>().unwrap();
-    let burn_m = net.mask(windows).to_data().try_to_vec::<f32>().unwrap();
+    let (m, f) = (cfg.mask_size, cfg.refine_channels);
+    let fine =
+        refine.then(|| Tensor::<4>::random([3, f, m, m], Distribution::Uniform(0.0, 2.0), &device));
+    let fine_values = fine
+        .as_ref()
+        .map(|t| t.to_data().try_to_vec::<f32>().unwrap());
+    let burn_m = net
+        .mask(windows, fine)
+        .to_data()
+        .try_to_vec::<f32>()
+        .unwrap();
     let input =
         tract_ndarray::Array4::from_shape_vec((3, cfg.feature_channels, k, k), window_values)
             .unwrap();
-    let out = mask
-        .run(tvec!(tract_onnx::prelude::Tensor::from(input).into()))
-        .unwrap();
+    let mut inputs = tvec!(tract_onnx::prelude::Tensor::from(input).into());
+    if let Some(v) = fine_values {
+        let t = tract_ndarray::Array4::from_shape_vec((3, f, m, m), v).unwrap();
+        inputs.push(tract_onnx::prelude::Tensor::from(t).into());
+    }
+    let out = mask.run(inputs).unwrap();
     assert_eq!(out[0].shape(), &[3, 1, cfg.mask_size, cfg.mask_size]);
     let dm = max_abs_diff(&burn_m, &values(&out[0]));
     assert!(dm <= 1e-4, "mask differs by {dm}");

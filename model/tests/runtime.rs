@@ -112,7 +112,7 @@ fn mask_head_pads_batches_and_keeps_order() {
     let per = C * K * K;
     let n = 5;
     let windows = noise(n * per, 3);
-    let out = rt.run_mask(&windows, n, 4).unwrap();
+    let out = rt.run_mask(&windows, &[], n, 4).unwrap();
     assert_eq!(out.len(), n * M * M);
     for i in 0..n {
         for u in 0..M {
@@ -123,7 +123,7 @@ fn mask_head_pads_batches_and_keeps_order() {
             }
         }
     }
-    assert!(rt.run_mask(&[], 0, 4).unwrap().is_empty());
+    assert!(rt.run_mask(&[], &[], 0, 4).unwrap().is_empty());
 }
 
 #[test]
@@ -142,7 +142,7 @@ fn bad_inputs_are_errors_not_panics() {
         Err(RuntimeError::Input(_))
     ));
     assert!(matches!(
-        rt.run_mask(&[0.0; 3], 1, 1),
+        rt.run_mask(&[0.0; 3], &[], 1, 1),
         Err(RuntimeError::Input(_))
     ));
 }

@@ -37,9 +37,13 @@ fn runtime_matches_burn_on_an_exported_model_dir() {
     for (h, w) in [(64usize, 96usize), (48, 32)] {
         let image = Tensor::<4>::random([1, 3, h, w], Distribution::Uniform(0.0, 1.0), &device);
         let pixels = image.to_data().try_to_vec::<f32>().unwrap();
-        let features = net.features(image);
+        let (features, fine) = net.trunk(image, true);
         let score = net.score_map(features.clone());
         let out = rt.run_trunk(&pixels, h, w).unwrap();
+        let fine = fine.expect("tiny refines its masks");
+        assert_eq!(out.fine_channels, cfg.refine_channels);
+        let dfine = max_abs_diff(&out.fine, &fine.to_data().try_to_vec::<f32>().unwrap());
+        assert!(dfine <= 1e-4, "fine {dfine}");
         assert_eq!([1, out.channels, out.fh, out.fw], features.dims());
         assert_eq!([1, 1, out.sh, out.sw], score.dims());
         let df = max_abs_diff(
@@ -52,8 +56,19 @@ fn runtime_matches_burn_on_an_exported_model_dir() {
     let (c, k, m) = (cfg.feature_channels, cfg.cells(), cfg.mask_size);
     let windows = Tensor::<4>::random([3, c, k, k], Distribution::Uniform(0.0, 2.0), &device);
     let flat = windows.to_data().try_to_vec::<f32>().unwrap();
-    let want = net.mask(windows).to_data().try_to_vec::<f32>().unwrap();
-    let got = rt.run_mask(&flat, 3, 8).unwrap();
+    let f = cfg.refine_channels;
+    let fine = Tensor::<4>::random([3, f, m, m], Distribution::Uniform(0.0, 2.0), &device);
+    let fine_flat = fine.to_data().try_to_vec::<f32>().unwrap();
+    let want = net
+        .mask(windows, Some(fine))
+        .to_data()
+        .try_to_vec::<f32>()
+        .unwrap();
+    assert!(
+        rt.run_mask(&flat, &[], 3, 8).is_err(),
+        "a refining head needs the fine features"
+    );
+    let got = rt.run_mask(&flat, &fine_flat, 3, 8).unwrap();
     assert_eq!(got.len(), 3 * m * m);
     assert!(max_abs_diff(&got, &want) <= 1e-4);
 

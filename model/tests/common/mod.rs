@@ -219,6 +219,8 @@ pub fn config(scales: Vec<f64>) -> NetConfig {
         feature_channels: C,
         mask_size: M,
         scales,
+        refine_channels: 0,
+        refine_hidden: 0,
         ..NetConfig::tiny()
     }
 }
