@@ -416,18 +416,26 @@ impl ModelRuntime {
             file: MASK_FILE,
             message,
         };
-        let input = input_dims(mask, MASK_FILE)?;
-        let want = [g.channels, g.cells, g.cells];
+        // [N, a, b, c] with the three fixed sizes `want`.
+        let batch_of = |dims: &[TDim], want: [usize; 3]| {
+            dims.len() == 4
+                && dims[1..]
+                    .iter()
+                    .zip(want)
+                    .all(|(d, w)| d.to_i64().ok() == Some(w as i64))
+        };
         let inputs = if g.fine_channels > 0 { 2 } else { 1 };
-        if mask.inputs.len() != inputs
-            || input.len() != 4
-            || input[1..]
-                .iter()
-                .zip(want)
-                .any(|(d, w)| d.to_i64().ok() != Some(w as i64))
-        {
+        if mask.inputs.len() != inputs {
             return Err(bad(format!(
-                "expected one input `window` [N,{},{},{}], found {input:?}",
+                "expected {inputs} input(s) (`window`{}), found {}",
+                if inputs == 2 { ", `fine`" } else { "" },
+                mask.inputs.len()
+            )));
+        }
+        let input = input_dims(mask, MASK_FILE)?;
+        if !batch_of(&input, [g.channels, g.cells, g.cells]) {
+            return Err(bad(format!(
+                "expected the input `window` [N,{},{},{}], found {input:?}",
                 g.channels, g.cells, g.cells
             )));
         }
@@ -438,13 +446,7 @@ impl ModelRuntime {
                 .shape
                 .to_tvec();
             let m = g.mask_size;
-            let want = [g.fine_channels, m, m];
-            if fine.len() != 4
-                || fine[1..]
-                    .iter()
-                    .zip(want)
-                    .any(|(d, w)| d.to_i64().ok() != Some(w as i64))
-            {
+            if !batch_of(&fine, [g.fine_channels, m, m]) {
                 return Err(bad(format!(
                     "expected a second input `fine` [N,{},{m},{m}], found {fine:?}",
                     g.fine_channels

@@ -194,6 +194,24 @@ fn broken_models_are_rejected_at_load() {
         ),
         "{err}"
     );
+    // A config asking for mask refinement against graphs without `fine`.
+    let wants_fine = commonfate_model::config::NetConfig {
+        refine_channels: 4,
+        refine_hidden: 4,
+        mask_size: 4 * cfg.cells(),
+        ..cfg.clone()
+    };
+    let err = ModelRuntime::from_parts(wants_fine, &trunk, &mask, &opts).unwrap_err();
+    assert!(
+        matches!(
+            err,
+            RuntimeError::Graph {
+                file: "trunk.onnx",
+                ..
+            }
+        ),
+        "{err}"
+    );
     // Swapped graphs.
     assert!(ModelRuntime::from_parts(cfg.clone(), &mask, &trunk, &opts).is_err());
     let bad_scales = commonfate_model::config::NetConfig {
