@@ -18,11 +18,12 @@
 //! its size within `2^wrong_scale.0` of the canonical size. The mask target of a positive is
 //! the object's mask sampled on an M×M grid over the central window.
 //!
-//! Augmentation, drawn per crop ([`Augment`]): horizontal flips and transposes (together the
-//! four rotations-with-flips that keep the crop square), brightness, and colour: a random
-//! permutation of the RGB channels, a per-channel gain and a saturation change. A model
-//! trained on the sim's 36 training objects without colour changes reached AP@0.5 0.78 on
-//! training images and 0.27 on the unseen test objects: it learned the objects' colours.
+//! Augmentation, drawn per crop ([`Augment`]): horizontal flips and transposes (together
+//! four of the square's eight symmetries, a 90° rotation among them), brightness, and
+//! colour: a random permutation of the RGB channels, a per-channel gain and a saturation
+//! change. A model trained on the sim's 36 training objects without colour changes reached
+//! AP@0.5 0.78 on training images and 0.27 on the unseen test objects: it had learned the
+//! training objects rather than objectness.
 
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
