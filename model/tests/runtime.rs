@@ -147,6 +147,14 @@ fn bad_inputs_are_errors_not_panics() {
     ));
 }
 
+/// Asserts that `err` is a graph error about `file`.
+fn assert_graph_error(err: &RuntimeError, file: &str) {
+    assert!(
+        matches!(err, RuntimeError::Graph { file: f, .. } if *f == file),
+        "{err}"
+    );
+}
+
 #[test]
 fn broken_models_are_rejected_at_load() {
     let opts = RuntimeOptions { threads: 1 };
@@ -155,16 +163,7 @@ fn broken_models_are_rejected_at_load() {
     let mask = common::mask_onnx();
     // Corrupt bytes.
     let err = ModelRuntime::from_parts(cfg.clone(), b"not an onnx file", &mask, &opts).unwrap_err();
-    assert!(
-        matches!(
-            err,
-            RuntimeError::Graph {
-                file: "trunk.onnx",
-                ..
-            }
-        ),
-        "{err}"
-    );
+    assert_graph_error(&err, "trunk.onnx");
     // Config disagreeing with the graphs.
     let wrong_c = commonfate_model::config::NetConfig {
         feature_channels: 3,
@@ -184,16 +183,7 @@ fn broken_models_are_rejected_at_load() {
     ));
     let err = ModelRuntime::from_parts(cfg.clone(), &trunk, &common::mask_onnx_with(4), &opts)
         .unwrap_err();
-    assert!(
-        matches!(
-            err,
-            RuntimeError::Graph {
-                file: "mask.onnx",
-                ..
-            }
-        ),
-        "{err}"
-    );
+    assert_graph_error(&err, "mask.onnx");
     // A config asking for mask refinement against graphs without `fine`.
     let wants_fine = commonfate_model::config::NetConfig {
         refine_channels: 4,
@@ -202,16 +192,7 @@ fn broken_models_are_rejected_at_load() {
         ..cfg.clone()
     };
     let err = ModelRuntime::from_parts(wants_fine, &trunk, &mask, &opts).unwrap_err();
-    assert!(
-        matches!(
-            err,
-            RuntimeError::Graph {
-                file: "trunk.onnx",
-                ..
-            }
-        ),
-        "{err}"
-    );
+    assert_graph_error(&err, "trunk.onnx");
     // Swapped graphs.
     assert!(ModelRuntime::from_parts(cfg.clone(), &mask, &trunk, &opts).is_err());
     let bad_scales = commonfate_model::config::NetConfig {
