@@ -19,9 +19,10 @@
 //! the object's mask sampled on an M×M grid over the central window.
 //!
 //! Augmentation, drawn per crop ([`Augment`]): horizontal flips and transposes (together
-//! four of the square's eight symmetries, a 90° rotation among them), brightness, and
-//! colour: a random permutation of the RGB channels, a per-channel gain and a saturation
-//! change. A model trained on the sim's 36 training objects without colour changes reached
+//! four of the square's eight symmetries, a 90° rotation among them), optionally a rotation
+//! by any angle up to `rotate` degrees (the sampling grid turns about the window centre),
+//! brightness, and colour: a random permutation of the RGB channels, a per-channel gain and
+//! a saturation change. A model trained on the sim's 36 training objects without colour changes reached
 //! AP@0.5 0.78 on training images and 0.27 on the unseen test objects: it had learned the
 //! training objects rather than objectness.
 
@@ -312,6 +313,11 @@ pub struct SamplingConfig {
     /// U(1 − s, 1 + s).
     #[serde(default)]
     pub saturation: f32,
+    /// Rotation about the window centre by U(±r) degrees (0 = none): stripes, grids and the
+    /// edges of the mat then come at every angle, not only the few the training backgrounds
+    /// show.
+    #[serde(default)]
+    pub rotate: f64,
 }
 
 /// The augmentation of one crop (see the module notes), applied identically to its mask.
@@ -327,6 +333,9 @@ pub struct Augment {
     pub gain: [f32; 3],
     /// Saturation factor (1 = unchanged, 0 = grey).
     pub saturation: f32,
+    /// Rotation of the sampling grid about the window centre, in radians (counter-clockwise
+    /// in image coordinates, applied before the flip and transpose).
+    pub angle: f64,
 }
 
 impl Augment {
@@ -337,12 +346,23 @@ impl Augment {
         perm: [0, 1, 2],
         gain: [1.0; 3],
         saturation: 1.0,
+        angle: 0.0,
     };
 
     /// Where sample (v, u) of a side×side grid lands: (row, column).
     fn place(&self, v: usize, u: usize, side: usize) -> (usize, usize) {
         let (r, c) = if self.transpose { (u, v) } else { (v, u) };
         (r, if self.flip { side - 1 - c } else { c })
+    }
+
+    /// The image-space offset of a sampling-grid offset `(dx, dy)` (both in image pixels
+    /// from the window centre) under the rotation.
+    fn rotate(&self, dx: f64, dy: f64) -> (f64, f64) {
+        if self.angle == 0.0 {
+            return (dx, dy);
+        }
+        let (sin, cos) = self.angle.sin_cos();
+        (cos * dx - sin * dy, sin * dx + cos * dy)
     }
 }
 
@@ -361,6 +381,7 @@ impl Default for SamplingConfig {
             channel_shuffle: true,
             colour_gain: 0.2,
             saturation: 0.5,
+            rotate: 0.0,
         }
     }
 }
@@ -609,12 +630,18 @@ impl Sampler {
         let brightness = jitter(cfg.brightness);
         let gain = [0; 3].map(|_| brightness * jitter(cfg.colour_gain));
         let saturation = jitter(cfg.saturation);
+        let angle = if cfg.rotate > 0.0 {
+            self.rng.random_range(-cfg.rotate..=cfg.rotate).to_radians()
+        } else {
+            0.0
+        };
         Augment {
             flip,
             transpose,
             perm,
             gain,
             saturation,
+            angle,
         }
     }
 
@@ -670,15 +697,13 @@ pub fn render_crop(
         }
     };
     for v in 0..crop {
-        let y = w.cy + (v as f64 + 0.5 - half) / w.f - 0.5;
-        let y0 = y.floor();
-        let fy = (y - y0) as f32;
-        let y0 = y0 as i64;
+        let dy = (v as f64 + 0.5 - half) / w.f;
         for u in 0..crop {
-            let x = w.cx + (u as f64 + 0.5 - half) / w.f - 0.5;
-            let x0 = x.floor();
-            let fx = (x - x0) as f32;
-            let x0 = x0 as i64;
+            let (ox, oy) = aug.rotate((u as f64 + 0.5 - half) / w.f, dy);
+            let (x, y) = (w.cx + ox - 0.5, w.cy + oy - 0.5);
+            let (x0, y0) = (x.floor(), y.floor());
+            let (fx, fy) = ((x - x0) as f32, (y - y0) as f32);
+            let (x0, y0) = (x0 as i64, y0 as i64);
             let (row, col) = aug.place(v, u, crop);
             let rgb = [0, 1, 2].map(|c| {
                 let top = fetch(x0, y0, c) * (1.0 - fx) + fetch(x0 + 1, y0, c) * fx;
@@ -703,10 +728,10 @@ pub fn render_mask(obj: &Instance, w: &Window, net: &NetConfig, aug: &Augment, o
     out.resize(start + m * m, 0);
     for p in 0..m {
         let wy = (p as f64 + 0.5) * win / m as f64 - win / 2.0;
-        let y = (w.cy + wy / w.f).floor() as i64;
         for q in 0..m {
             let wx = (q as f64 + 0.5) * win / m as f64 - win / 2.0;
-            let x = (w.cx + wx / w.f).floor() as i64;
+            let (ox, oy) = aug.rotate(wx / w.f, wy / w.f);
+            let (x, y) = ((w.cx + ox).floor() as i64, (w.cy + oy).floor() as i64);
             let (row, col) = aug.place(p, q, m);
             out[start + row * m + col] = u8::from(obj.contains(x, y));
         }
@@ -991,6 +1016,50 @@ mod tests {
     }
 
     #[test]
+    fn a_quarter_turn_moves_crop_and_mask_together() {
+        // Rotating the sampling grid by 90° reads at (−dy, dx) what the plain grid reads at
+        // (dx, dy): output (v, u) is the plain crop's (u, side − 1 − v), in pixels and mask.
+        let net = NetConfig::tiny();
+        let mut rng = ChaCha8Rng::seed_from_u64(4);
+        let (rgb, masks) = synthetic::image(90, 70, 2, &mut rng);
+        let img = TrainImage::new("x", rgb, &masks);
+        let obj = &img.objects[0];
+        let [cx, cy] = obj.centre();
+        let w = Window {
+            cx: cx + 0.3,
+            cy: cy - 0.2,
+            f: 0.9,
+        };
+        let (crop, m) = (net.crop(), net.mask_size);
+        let plane = crop * crop;
+        let quarter = Augment {
+            angle: std::f64::consts::FRAC_PI_2,
+            ..Augment::NONE
+        };
+        let (mut base, mut base_mask, mut got, mut got_mask) =
+            (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+        render_crop(&img, &w, &net, &Augment::NONE, &mut base);
+        render_mask(obj, &w, &net, &Augment::NONE, &mut base_mask);
+        render_crop(&img, &w, &net, &quarter, &mut got);
+        render_mask(obj, &w, &net, &quarter, &mut got_mask);
+        for ch in 0..3 {
+            for v in 0..crop {
+                for u in 0..crop {
+                    let want = base[ch * plane + u * crop + (crop - 1 - v)];
+                    assert!((got[ch * plane + v * crop + u] - want).abs() < 1e-4);
+                }
+            }
+        }
+        for v in 0..m {
+            for u in 0..m {
+                assert_eq!(got_mask[v * m + u], base_mask[u * m + (m - 1 - v)]);
+            }
+        }
+        assert!(base_mask.contains(&1));
+        assert_ne!(got_mask, base_mask, "the mask turned with the crop");
+    }
+
+    #[test]
     fn sampled_augmentations_stay_in_range() {
         let net = NetConfig::tiny();
         let mut rng = ChaCha8Rng::seed_from_u64(3);
@@ -1001,11 +1070,16 @@ mod tests {
             })
             .collect();
         let set = Arc::new(TrainSet::from_images("aug", images));
-        let cfg = SamplingConfig::default();
+        let cfg = SamplingConfig {
+            rotate: 30.0,
+            ..SamplingConfig::default()
+        };
         let mut sampler = Sampler::new(set, &net, &cfg, 1).unwrap();
         let mut perms = std::collections::HashSet::new();
+        let mut widest: f64 = 0.0;
         for _ in 0..200 {
             let a = sampler.augment();
+            widest = widest.max(a.angle.abs());
             let mut sorted = a.perm;
             sorted.sort_unstable();
             assert_eq!(sorted, [0, 1, 2]);
@@ -1014,8 +1088,10 @@ mod tests {
             let hi = (1.0 + cfg.brightness) * (1.0 + cfg.colour_gain);
             assert!(a.gain.iter().all(|g| (lo..=hi).contains(g)));
             assert!((1.0 - cfg.saturation..=1.0 + cfg.saturation).contains(&a.saturation));
+            assert!(a.angle.abs() <= cfg.rotate.to_radians() + 1e-12);
         }
         assert_eq!(perms.len(), 6, "every channel order is drawn");
+        assert!(widest > 20f64.to_radians(), "rotations are drawn: {widest}");
         let batch = sampler.batch(BatchKind::Mask, 4);
         assert!(batch.images.iter().all(|v| (0.0..=1.0).contains(v)));
     }

@@ -15,12 +15,14 @@
 use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
+use std::sync::mpsc::{Receiver, SyncSender, sync_channel};
+use std::thread::JoinHandle;
 use std::time::Instant;
 
 use burn::module::Module;
 use burn::optim::decay::WeightDecayConfig;
 use burn::optim::momentum::MomentumConfig;
-use burn::optim::{AdamWConfig, GradientsParams, ModuleOptimizer, SgdConfig};
+use burn::optim::{AdamWConfig, GradientsAccumulator, GradientsParams, ModuleOptimizer, SgdConfig};
 use burn::tensor::{Device, Tensor, TensorData};
 use serde::{Deserialize, Serialize};
 
@@ -84,6 +86,22 @@ pub struct TrainConfig {
     pub seed: u64,
     /// Prepared batches the loader may hold.
     pub queue: usize,
+    /// Threads one step's gradient is computed on, each over an interleaved share of the
+    /// batch (batch norm then normalises each share by its own statistics). burn's ops alone
+    /// keep ~1.25 cores busy at batch 32; 2 threads take a fast-preset step from ~0.30 to
+    /// ~0.26 s on the 2-core machine it was measured on.
+    #[serde(default = "one_thread")]
+    pub threads: usize,
+    /// Time budget in seconds: training stops when it is spent even if `steps` are not done,
+    /// and the learning-rate milestones fall at fractions of the budget (whichever of the
+    /// step count and the clock is further along). Runs with a budget depend on the speed
+    /// of the machine; `train.json` and `data.json` record the steps actually taken.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub max_seconds: Option<f64>,
+}
+
+fn one_thread() -> usize {
+    1
 }
 
 impl Default for TrainConfig {
@@ -106,6 +124,8 @@ impl Default for TrainConfig {
             sampling: SamplingConfig::default(),
             seed: 0,
             queue: 4,
+            threads: 2,
+            max_seconds: None,
         }
     }
 }
@@ -113,6 +133,12 @@ impl Default for TrainConfig {
 impl TrainConfig {
     /// Learning rate at `step` (0-based): warm-up, then stepped down at the milestones.
     pub fn lr_at(&self, step: usize) -> f64 {
+        self.lr_at_progress(step, step as f64 / self.steps.max(1) as f64)
+    }
+
+    /// Learning rate at `step` (0-based) when a share `progress` (0..1) of the run is done:
+    /// warm-up over the first `warmup` steps, then ×`lr_gamma` at every milestone passed.
+    pub fn lr_at_progress(&self, step: usize, progress: f64) -> f64 {
         let warm = if self.warmup > 0 && step < self.warmup {
             (step + 1) as f64 / self.warmup as f64
         } else {
@@ -121,7 +147,7 @@ impl TrainConfig {
         let passed = self
             .lr_milestones
             .iter()
-            .filter(|&&m| step as f64 >= m * self.steps as f64)
+            .filter(|&&m| progress >= m)
             .count();
         self.lr * warm * self.lr_gamma.powi(passed as i32)
     }
@@ -130,6 +156,22 @@ impl TrainConfig {
     pub fn validate(&self) -> Result<(), ModelError> {
         if self.batch == 0 {
             return Err(ModelError::Config("batch must be positive".into()));
+        }
+        if let Some(t) = self.max_seconds
+            && !(t.is_finite() && t > 0.0)
+        {
+            return Err(ModelError::Config(format!(
+                "the time budget must be positive, got {t} s"
+            )));
+        }
+        if self.threads == 0 {
+            return Err(ModelError::Config("threads must be at least 1".into()));
+        }
+        if !(0.0..=180.0).contains(&self.sampling.rotate) {
+            return Err(ModelError::Config(format!(
+                "rotate must be 0..=180 degrees, got {}",
+                self.sampling.rotate
+            )));
         }
         if !(self.lr.is_finite() && self.lr > 0.0) {
             return Err(ModelError::Config(format!(
@@ -181,6 +223,139 @@ pub struct DataManifest {
     pub steps: usize,
     /// Samples drawn (steps × batch).
     pub samples: usize,
+}
+
+/// Which samples of a batch of `b` each of `shards` shards takes: every `shards`-th one, so
+/// every shard holds the batch's mix of positives and negatives. (Contiguous halves would put
+/// the score batch's positives in one shard and its negatives in the other, and batch norm's
+/// per-shard statistics would then tell the score head the label.)
+fn shard_indices(b: usize, shards: usize) -> Vec<Vec<usize>> {
+    (0..shards)
+        .map(|i| (i..b).step_by(shards).collect())
+        .collect()
+}
+
+/// One shard of a step: the network to differentiate and the crops and targets it covers.
+struct ShardJob {
+    net: Net,
+    kind: BatchKind,
+    n: usize,
+    crop: usize,
+    images: Vec<f32>,
+    labels: Vec<f32>,
+    masks: Vec<u8>,
+    /// The shard's share of the batch.
+    weight: f64,
+}
+
+/// What one shard of a step computed.
+struct ShardOut {
+    /// Its loss, weighted by its share of the batch.
+    loss: f64,
+    grads: GradientsParams,
+    rsl_satisfied: Option<f64>,
+    weight: f64,
+}
+
+/// Forward and backward over one shard.
+fn run_shard(job: ShardJob, loss: &MaskLoss, device: &Device) -> Result<ShardOut, ModelError> {
+    let (n, s) = (job.n, job.crop);
+    let x = Tensor::<4>::from_data(TensorData::new(job.images, [n, 3, s, s]), device);
+    let net = job.net;
+    let mut rsl_satisfied = None;
+    let value = match job.kind {
+        BatchKind::Score => {
+            let logits = net.window_score(x);
+            let labels = Tensor::<1>::from_data(TensorData::new(job.labels, [n]), device);
+            bce_with_logits(logits, labels)
+        }
+        BatchKind::Mask => {
+            let m2 = net.config().mask_size.pow(2);
+            let logits = net.window_mask(x);
+            let target = match loss {
+                MaskLoss::Ce => job.masks.iter().map(|&v| f32::from(v)).collect(),
+                MaskLoss::Rsl(p) => {
+                    let q = logits
+                        .clone()
+                        .detach()
+                        .into_data()
+                        .try_to_vec::<f32>()
+                        .map_err(|e| ModelError::Input(format!("{e:?}")))?;
+                    let (t, met) = latent_targets(&q, &job.masks, m2, p)?;
+                    rsl_satisfied = Some(met);
+                    t
+                }
+            };
+            let target = Tensor::<2>::from_data(TensorData::new(target, [n, m2]), device);
+            bce_with_logits(logits, target)
+        }
+    };
+    let value = value.mul_scalar(job.weight);
+    let loss_value = f64::from(
+        value
+            .clone()
+            .into_data()
+            .try_to_vec::<f32>()
+            .map_err(|e| ModelError::Input(format!("{e:?}")))?[0],
+    );
+    let grads = GradientsParams::from_grads(value.backward(), &net);
+    Ok(ShardOut {
+        loss: loss_value,
+        grads,
+        rsl_satisfied,
+        weight: job.weight,
+    })
+}
+
+/// A long-lived thread running shards for a [`Trainer`].
+struct ShardWorker {
+    jobs: Option<SyncSender<ShardJob>>,
+    results: Receiver<Result<ShardOut, ModelError>>,
+    handle: Option<JoinHandle<()>>,
+}
+
+impl ShardWorker {
+    fn spawn(i: usize, loss: MaskLoss, device: Device) -> Result<Self, ModelError> {
+        let (jobs, job_rx) = sync_channel::<ShardJob>(1);
+        let (result_tx, results) = sync_channel(1);
+        let handle = std::thread::Builder::new()
+            .name(format!("commonfate-train-{i}"))
+            .spawn(move || {
+                for job in job_rx {
+                    if result_tx.send(run_shard(job, &loss, &device)).is_err() {
+                        break;
+                    }
+                }
+            })
+            .map_err(|e| ModelError::Config(format!("cannot start a training thread: {e}")))?;
+        Ok(Self {
+            jobs: Some(jobs),
+            results,
+            handle: Some(handle),
+        })
+    }
+
+    fn send(&self, job: ShardJob) -> Result<(), ModelError> {
+        self.jobs
+            .as_ref()
+            .and_then(|tx| tx.send(job).ok())
+            .ok_or_else(|| ModelError::Input("a training thread has stopped".into()))
+    }
+
+    fn recv(&self) -> Result<ShardOut, ModelError> {
+        self.results
+            .recv()
+            .map_err(|_| ModelError::Input("a training thread has stopped".into()))?
+    }
+}
+
+impl Drop for ShardWorker {
+    fn drop(&mut self) {
+        self.jobs.take();
+        if let Some(h) = self.handle.take() {
+            let _ = h.join();
+        }
+    }
 }
 
 /// The result of a finished run.
@@ -320,6 +495,12 @@ pub struct Trainer {
     step: usize,
     score_loss: Option<f64>,
     mask_loss: Option<f64>,
+    /// Threads for the shards after the first. They live as long as the trainer: burn's
+    /// batch-norm running statistics are kept per thread id and merged when the same thread
+    /// comes back, so a fresh thread per step would never fold its update in.
+    workers: Vec<ShardWorker>,
+    /// Share of the run done, when the caller tracks it (a time budget); else steps / steps.
+    progress: Option<f64>,
 }
 
 impl std::fmt::Debug for Trainer {
@@ -336,6 +517,9 @@ impl Trainer {
         cfg.validate()?;
         let device = Device::flex().autodiff();
         let net = net.to_device(&device).train();
+        let workers = (1..cfg.threads)
+            .map(|i| ShardWorker::spawn(i, cfg.loss, device.clone()))
+            .collect::<Result<_, _>>()?;
         Ok(Self {
             net,
             optim: optimizer(cfg),
@@ -344,7 +528,15 @@ impl Trainer {
             step: 0,
             score_loss: None,
             mask_loss: None,
+            workers,
+            progress: None,
         })
+    }
+
+    /// Sets the share of the run done (0..1) that the next steps' learning rate follows,
+    /// instead of step / steps (see [`TrainConfig::max_seconds`]).
+    pub fn set_progress(&mut self, progress: f64) {
+        self.progress = Some(progress);
     }
 
     /// The network as trained so far.
@@ -352,69 +544,92 @@ impl Trainer {
         &self.net
     }
 
-    /// One optimizer step on `batch`.
+    /// One optimizer step on `batch`: the batch is cut into `threads` contiguous shards whose
+    /// gradients are computed at once (the first on this thread, the others on the trainer's
+    /// worker threads), each shard's loss weighted by its share of the batch so the summed
+    /// gradient is the gradient of the batch mean, and applied together.
     pub fn step(&mut self, batch: &crate::data::Batch) -> Result<LogEntry, ModelError> {
         let start = Instant::now();
         let (b, s) = (batch.size, batch.crop);
-        if batch.images.len() != b * 3 * s * s {
+        let px = 3 * s * s;
+        if b == 0 || batch.images.len() != b * px {
             return Err(ModelError::Input(format!(
                 "batch of {b} crops of {s}² has {} values",
                 batch.images.len()
             )));
         }
-        let x = Tensor::<4>::from_data(
-            TensorData::new(batch.images.clone(), [b, 3, s, s]),
-            &self.device,
-        );
-        let lr = self.cfg.lr_at(self.step);
-        let mut rsl_satisfied = None;
-        let loss = match batch.kind {
-            BatchKind::Score => {
-                let logits = self.net.window_score(x);
-                let labels = Tensor::<1>::from_data(
-                    TensorData::new(batch.labels.clone(), [b]),
-                    &self.device,
-                );
-                bce_with_logits(logits, labels)
+        let m2 = self.net.config().mask_size.pow(2);
+        match batch.kind {
+            BatchKind::Score if batch.labels.len() != b => {
+                return Err(ModelError::Input(format!(
+                    "score batch of {b} has {} labels",
+                    batch.labels.len()
+                )));
             }
-            BatchKind::Mask => {
-                let m2 = self.net.config().mask_size.pow(2);
-                if batch.masks.len() != b * m2 {
-                    return Err(ModelError::Input(format!(
-                        "mask batch has {} pixels, want {}",
-                        batch.masks.len(),
-                        b * m2
-                    )));
-                }
-                let logits = self.net.window_mask(x);
-                let target = match &self.cfg.loss {
-                    MaskLoss::Ce => batch.masks.iter().map(|&v| f32::from(v)).collect(),
-                    MaskLoss::Rsl(p) => {
-                        let q = logits
-                            .clone()
-                            .detach()
-                            .into_data()
-                            .try_to_vec::<f32>()
-                            .map_err(|e| ModelError::Input(format!("{e:?}")))?;
-                        let (t, met) = latent_targets(&q, &batch.masks, m2, p)?;
-                        rsl_satisfied = Some(met);
-                        t
-                    }
-                };
-                let target = Tensor::<2>::from_data(TensorData::new(target, [b, m2]), &self.device);
-                bce_with_logits(logits, target)
+            BatchKind::Mask if batch.masks.len() != b * m2 => {
+                return Err(ModelError::Input(format!(
+                    "mask batch has {} pixels, want {}",
+                    batch.masks.len(),
+                    b * m2
+                )));
             }
+            _ => {}
+        }
+        let lr = match self.progress {
+            Some(p) => self.cfg.lr_at_progress(self.step, p),
+            None => self.cfg.lr_at(self.step),
         };
-        let value = f64::from(
-            loss.clone()
-                .into_data()
-                .try_to_vec::<f32>()
-                .map_err(|e| ModelError::Input(format!("{e:?}")))?[0],
-        );
-        let grads = GradientsParams::from_grads(loss.backward(), &self.net);
+        let shards = (self.workers.len() + 1).min(b);
+        let mut jobs = shard_indices(b, shards).into_iter().map(|idx| {
+            // A shard on another thread needs its own autodiff graph (one graph shared
+            // between threads deadlocks burn's graph merging): a fork has its own leaves
+            // under the same parameter ids, so its gradients add up with the others'.
+            let net = if shards > 1 {
+                self.net.clone().fork(&self.device)
+            } else {
+                self.net.clone()
+            };
+            let mut job = ShardJob {
+                net,
+                kind: batch.kind,
+                n: idx.len(),
+                crop: s,
+                images: Vec::with_capacity(idx.len() * px),
+                labels: Vec::with_capacity(idx.len()),
+                masks: Vec::new(),
+                weight: idx.len() as f64 / b as f64,
+            };
+            for &j in &idx {
+                job.images
+                    .extend_from_slice(&batch.images[j * px..(j + 1) * px]);
+                job.labels.push(batch.labels[j]);
+                if batch.kind == BatchKind::Mask {
+                    job.masks
+                        .extend_from_slice(&batch.masks[j * m2..(j + 1) * m2]);
+                }
+            }
+            job
+        });
+        let own = jobs.next().expect("a batch has at least one shard");
+        for (job, worker) in jobs.zip(&self.workers) {
+            worker.send(job)?;
+        }
+        let mut outs = vec![run_shard(own, &self.cfg.loss, &self.device)];
+        outs.extend(self.workers[..shards - 1].iter().map(ShardWorker::recv));
+        let mut value = 0.0;
+        let mut satisfied: Option<f64> = None;
+        let mut acc = GradientsAccumulator::<Net>::new();
+        for out in outs {
+            let out = out?;
+            value += out.loss;
+            if let Some(met) = out.rsl_satisfied {
+                *satisfied.get_or_insert(0.0) += met * out.weight;
+            }
+            acc.accumulate(&self.net, out.grads);
+        }
         // The optimizer consumes the module and hands back the updated one.
         let net = self.net.clone();
-        self.net = self.optim.step(lr, net, grads);
+        self.net = self.optim.step(lr, net, acc.grads());
         match batch.kind {
             BatchKind::Score => self.score_loss = Some(value),
             BatchKind::Mask => self.mask_loss = Some(value),
@@ -428,7 +643,7 @@ impl Trainer {
             kind: batch.kind,
             samples_per_s: b as f64 / start.elapsed().as_secs_f64().max(1e-9),
             lr,
-            rsl_satisfied,
+            rsl_satisfied: satisfied,
             elapsed_s: 0.0,
         })
     }
@@ -493,7 +708,14 @@ pub fn train(
     let mut log = Vec::with_capacity(cfg.steps);
     let start = Instant::now();
     let mut last = Instant::now();
-    for _ in 0..cfg.steps {
+    for step in 0..cfg.steps {
+        if let Some(budget) = cfg.max_seconds {
+            let spent = start.elapsed().as_secs_f64();
+            if spent >= budget {
+                break;
+            }
+            trainer.set_progress((spent / budget).max(step as f64 / cfg.steps as f64));
+        }
         let batch = loader.next_batch();
         let mut entry = trainer.step(&batch)?;
         let now = Instant::now();
@@ -512,11 +734,16 @@ pub fn train(
     drop(loader);
     let seconds = start.elapsed().as_secs_f64();
     let net = trainer.finish();
+    let steps = log.len();
     let manifest = DataManifest {
         data: data.info(),
         init: opts.init.clone(),
-        steps: cfg.steps,
-        samples: cfg.steps * cfg.batch,
+        steps,
+        samples: steps * cfg.batch,
+    };
+    let cfg = &TrainConfig {
+        steps,
+        ..cfg.clone()
     };
     let tmp = temp_sibling(out);
     if tmp.exists() {
@@ -536,4 +763,28 @@ pub fn train(
         seconds,
         parameters,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn shards_share_the_batch_mix_of_labels() {
+        // A score batch lists its positives first; every shard must see both kinds in the
+        // batch's proportion, or batch norm's per-shard statistics leak the label.
+        let labels: Vec<f32> = (0..32).map(|i| if i < 16 { 1.0 } else { 0.0 }).collect();
+        for shards in [1, 2, 3, 4] {
+            let idx = shard_indices(32, shards);
+            assert_eq!(idx.len(), shards);
+            let mut all: Vec<usize> = idx.iter().flatten().copied().collect();
+            all.sort_unstable();
+            assert_eq!(all, (0..32).collect::<Vec<_>>(), "each sample exactly once");
+            for shard in &idx {
+                let pos = shard.iter().filter(|&&j| labels[j] == 1.0).count() as f64;
+                let share = pos / shard.len() as f64;
+                assert!((share - 0.5).abs() <= 0.1, "{shards} shards: {shard:?}");
+            }
+        }
+    }
 }

@@ -38,6 +38,9 @@ pub struct TrainBenchArgs {
     /// Skip the training-step timing (search and loader only).
     #[arg(long)]
     pub no_steps: bool,
+    /// Threads each step's batch is split over.
+    #[arg(long, default_value_t = TrainConfig::default().threads)]
+    pub threads: usize,
 }
 
 /// Mean seconds of the latent target search over a batch of `n` M×M masks.
@@ -125,6 +128,7 @@ pub fn run(args: TrainBenchArgs) -> anyhow::Result<()> {
                 batch: args.batch,
                 loss,
                 warmup: 0,
+                threads: args.threads,
                 ..TrainConfig::default()
             };
             let mut trainer = Trainer::new(net.clone(), &train)?;

@@ -116,6 +116,19 @@ pub struct TrainArgs {
     /// Override the feature cells (16 px) of image context around every training crop.
     #[arg(long)]
     pub context: Option<usize>,
+    /// Threads each step's batch is split over (each computes the gradient of its share;
+    /// burn's own ops keep barely more than one core busy at batch 32).
+    #[arg(long, default_value_t = TrainConfig::default().threads)]
+    pub threads: usize,
+    /// Rotate each crop (and its mask) by up to ± this many degrees (default: the sampling
+    /// default; 0 = off). Applies with either --augment.
+    #[arg(long)]
+    pub rotate: Option<f64>,
+    /// Time budget in minutes: stop when it is spent even if --steps are not done; the
+    /// learning-rate steps then fall at 60 % and 85 % of the budget (or of --steps, whichever
+    /// comes first). The steps taken depend on the machine's speed.
+    #[arg(long)]
+    pub minutes: Option<f64>,
 }
 
 impl TrainArgs {
@@ -147,6 +160,9 @@ impl TrainArgs {
                 ..sampling
             };
         }
+        if let Some(r) = self.rotate {
+            sampling.rotate = r;
+        }
         TrainConfig {
             steps: self.steps,
             sampling,
@@ -157,6 +173,8 @@ impl TrainArgs {
             weight_decay: self.weight_decay,
             loss,
             seed: self.seed,
+            threads: self.threads,
+            max_seconds: self.minutes.map(|m| m * 60.0),
             ..TrainConfig::default()
         }
     }
@@ -211,7 +229,7 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
     let set = set.context("no --coco directory given")?;
     let info = set.info();
     eprintln!(
-        "training {} ({} images, {} objects), preset {}, loss {:?}, {} steps of {}",
+        "training {} ({} images, {} objects), preset {}, loss {:?}, {} steps of {}{}",
         args.out.display(),
         info.images,
         info.objects,
@@ -222,7 +240,10 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
         },
         cfg.loss,
         cfg.steps,
-        cfg.batch
+        cfg.batch,
+        cfg.max_seconds
+            .map(|t| format!(" or {:.1} minutes, whichever ends first", t / 60.0))
+            .unwrap_or_default()
     );
     let bar = ProgressBar::new(cfg.steps as u64);
     bar.set_style(
@@ -255,11 +276,12 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
     let report = train(&net_cfg, &cfg, data, &args.out, &opts, &mut progress)
         .with_context(|| format!("training {}", args.out.display()))?;
     bar.finish();
-    let secs_per_step = report.seconds / cfg.steps.max(1) as f64;
+    let secs_per_step = report.seconds / report.log.len().max(1) as f64;
     eprintln!(
-        "wrote {} ({} parameters) in {:.1} s ({:.3} s/step, {:.1} samples/s)",
+        "wrote {} ({} parameters) after {} steps in {:.1} s ({:.3} s/step, {:.1} samples/s)",
         report.dir.display(),
         report.parameters,
+        report.log.len(),
         report.seconds,
         secs_per_step,
         cfg.batch as f64 / secs_per_step.max(1e-9)

@@ -210,3 +210,118 @@ mod onnx {
             .to_vec()
     }
 }
+
+#[test]
+fn sharded_steps_keep_the_batch_norm_statistics() {
+    // burn keeps a batch norm's running statistics per thread and folds a thread's update in
+    // when that thread comes back: shards on fresh threads every step would leave them at
+    // their initial values (and the exported model useless). The sharded trainer's running
+    // mean after 15 steps must be the single-threaded one's, up to the shards' own batch
+    // statistics.
+    let dir = tempfile::tempdir().unwrap();
+    synthetic::write_coco(dir.path(), 4, 80, 64, 12).unwrap();
+    let set: Arc<dyn Dataset> = Arc::new(
+        DataSource::Coco {
+            dir: dir.path().into(),
+        }
+        .load()
+        .unwrap(),
+    );
+    let cfg = NetConfig::tiny();
+    let mut sampler = Sampler::new(set, &cfg, &SamplingConfig::default(), 5).unwrap();
+    let batch = sampler.batch(BatchKind::Score, 16);
+    let net = Net::new(&cfg, &Device::flex()).unwrap();
+    let stats = |threads: usize| {
+        let tc = TrainConfig {
+            threads,
+            lr: 1e-4,
+            ..tiny_train(15, MaskLoss::Ce)
+        };
+        let mut trainer = Trainer::new(net.clone(), &tc).unwrap();
+        for _ in 0..15 {
+            trainer.step(&batch).unwrap();
+        }
+        let mean = trainer.finish().stem.bn.running_mean.value();
+        mean.into_data().try_to_vec::<f32>().unwrap()
+    };
+    let one = stats(1);
+    let norm = |v: &[f32]| v.iter().map(|x| x * x).sum::<f32>().sqrt();
+    assert!(norm(&one) > 1e-3, "the running mean moved: {one:?}");
+    for threads in [2, 3] {
+        let got = stats(threads);
+        let ratio = norm(&got) / norm(&one);
+        assert!(
+            (0.8..1.25).contains(&ratio),
+            "{threads} threads: running mean {got:?} against {one:?}"
+        );
+    }
+}
+
+#[test]
+fn a_time_budget_ends_the_run_and_drives_the_schedule() {
+    let tc = TrainConfig {
+        steps: 1000,
+        warmup: 10,
+        max_seconds: Some(60.0),
+        ..TrainConfig::default()
+    };
+    // By steps, step 100 of 1000 is before the first milestone; 70 % of the clock is past it.
+    assert_eq!(tc.lr_at(100), tc.lr);
+    assert!((tc.lr_at_progress(100, 0.7) - tc.lr * 0.1).abs() < 1e-12);
+    assert!((tc.lr_at_progress(100, 0.9) - tc.lr * 0.01).abs() < 1e-12);
+    assert!(
+        tc.lr_at_progress(0, 0.9) < tc.lr * 0.01,
+        "warm-up still applies"
+    );
+    for bad in [0.0, -1.0, f64::NAN] {
+        let t = TrainConfig {
+            max_seconds: Some(bad),
+            ..TrainConfig::default()
+        };
+        assert!(t.validate().is_err(), "{bad}");
+    }
+
+    // A budget far shorter than the steps stops the run early; the model directory says how
+    // many steps were taken.
+    let data = tempfile::tempdir().unwrap();
+    synthetic::write_coco(data.path(), 3, 64, 64, 6).unwrap();
+    let set: Arc<dyn Dataset> = Arc::new(
+        DataSource::Coco {
+            dir: data.path().into(),
+        }
+        .load()
+        .unwrap(),
+    );
+    let models = tempfile::tempdir().unwrap();
+    let out = models.path().join("budget");
+    let cfg = TrainConfig {
+        max_seconds: Some(1.0),
+        ..tiny_train(1_000_000, MaskLoss::Ce)
+    };
+    let report = train(
+        &NetConfig::tiny(),
+        &cfg,
+        set,
+        &out,
+        &RunOptions::default(),
+        &mut |_| {},
+    )
+    .unwrap();
+    let steps = report.log.len();
+    assert!(steps > 0 && steps < 1_000_000, "{steps} steps");
+    assert!(report.seconds < 30.0, "{} s", report.seconds);
+    let last = report.log.last().unwrap();
+    assert!(
+        last.lr < cfg.lr * 0.2,
+        "the schedule followed the clock: {}",
+        last.lr
+    );
+    let manifest: DataManifest =
+        serde_json::from_str(&std::fs::read_to_string(out.join(files::DATA)).unwrap()).unwrap();
+    assert_eq!(manifest.steps, steps);
+    assert_eq!(manifest.samples, steps * cfg.batch);
+    let written: TrainConfig =
+        serde_json::from_str(&std::fs::read_to_string(out.join(files::TRAIN)).unwrap()).unwrap();
+    assert_eq!(written.steps, steps);
+    assert_eq!(written.max_seconds, Some(1.0));
+}
