@@ -602,10 +602,11 @@ impl Trainer {
             for &j in &idx {
                 job.images
                     .extend_from_slice(&batch.images[j * px..(j + 1) * px]);
-                job.labels.push(batch.labels[j]);
-                if batch.kind == BatchKind::Mask {
-                    job.masks
-                        .extend_from_slice(&batch.masks[j * m2..(j + 1) * m2]);
+                match batch.kind {
+                    BatchKind::Score => job.labels.push(batch.labels[j]),
+                    BatchKind::Mask => job
+                        .masks
+                        .extend_from_slice(&batch.masks[j * m2..(j + 1) * m2]),
                 }
             }
             job
