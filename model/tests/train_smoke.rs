@@ -13,6 +13,24 @@ use commonfate_model::train::{
     load_net, train,
 };
 
+/// A synthetic COCO set of `images` `w`×`h` images written to a temporary directory (kept
+/// alive by the returned guard) and loaded.
+fn synthetic_set(
+    images: usize,
+    w: u32,
+    h: u32,
+    seed: u64,
+) -> (tempfile::TempDir, Arc<dyn Dataset>) {
+    let dir = tempfile::tempdir().unwrap();
+    synthetic::write_coco(dir.path(), images, w, h, seed).unwrap();
+    let set = DataSource::Coco {
+        dir: dir.path().into(),
+    }
+    .load()
+    .unwrap();
+    (dir, Arc::new(set))
+}
+
 fn tiny_train(steps: usize, loss: MaskLoss) -> TrainConfig {
     TrainConfig {
         steps,
@@ -27,15 +45,7 @@ fn tiny_train(steps: usize, loss: MaskLoss) -> TrainConfig {
 
 #[test]
 fn loss_decreases_on_a_fixed_batch() {
-    let dir = tempfile::tempdir().unwrap();
-    synthetic::write_coco(dir.path(), 4, 80, 64, 11).unwrap();
-    let set: Arc<dyn Dataset> = Arc::new(
-        DataSource::Coco {
-            dir: dir.path().into(),
-        }
-        .load()
-        .unwrap(),
-    );
+    let (_dir, set) = synthetic_set(4, 80, 64, 11);
     let cfg = NetConfig::tiny();
     let mut sampler = Sampler::new(set, &cfg, &SamplingConfig::default(), 3).unwrap();
     for (kind, loss, optimizer) in [
@@ -80,15 +90,7 @@ fn loss_decreases_on_a_fixed_batch() {
 
 #[test]
 fn train_writes_a_loadable_model_dir_and_init_fine_tunes() {
-    let data = tempfile::tempdir().unwrap();
-    synthetic::write_coco(data.path(), 3, 64, 64, 5).unwrap();
-    let set: Arc<dyn Dataset> = Arc::new(
-        DataSource::Coco {
-            dir: data.path().into(),
-        }
-        .load()
-        .unwrap(),
-    );
+    let (_data, set) = synthetic_set(3, 64, 64, 5);
     let models = tempfile::tempdir().unwrap();
     let out = models.path().join("m1");
     let cfg = NetConfig::tiny();
@@ -218,15 +220,7 @@ fn sharded_steps_keep_the_batch_norm_statistics() {
     // their initial values (and the exported model useless). The sharded trainer's running
     // mean after 15 steps must be the single-threaded one's, up to the shards' own batch
     // statistics.
-    let dir = tempfile::tempdir().unwrap();
-    synthetic::write_coco(dir.path(), 4, 80, 64, 12).unwrap();
-    let set: Arc<dyn Dataset> = Arc::new(
-        DataSource::Coco {
-            dir: dir.path().into(),
-        }
-        .load()
-        .unwrap(),
-    );
+    let (_dir, set) = synthetic_set(4, 80, 64, 12);
     let cfg = NetConfig::tiny();
     let mut sampler = Sampler::new(set, &cfg, &SamplingConfig::default(), 5).unwrap();
     let batch = sampler.batch(BatchKind::Score, 16);
@@ -283,15 +277,7 @@ fn a_time_budget_ends_the_run_and_drives_the_schedule() {
 
     // A budget far shorter than the steps stops the run early; the model directory says how
     // many steps were taken.
-    let data = tempfile::tempdir().unwrap();
-    synthetic::write_coco(data.path(), 3, 64, 64, 6).unwrap();
-    let set: Arc<dyn Dataset> = Arc::new(
-        DataSource::Coco {
-            dir: data.path().into(),
-        }
-        .load()
-        .unwrap(),
-    );
+    let (_data, set) = synthetic_set(3, 64, 64, 6);
     let models = tempfile::tempdir().unwrap();
     let out = models.path().join("budget");
     let cfg = TrainConfig {
