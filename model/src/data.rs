@@ -313,9 +313,9 @@ pub struct SamplingConfig {
     /// U(1 − s, 1 + s).
     #[serde(default)]
     pub saturation: f32,
-    /// Rotation about the window centre by U(±r) degrees (0 = none): stripes, grids and the
-    /// edges of the mat then come at every angle, not only the few the training backgrounds
-    /// show.
+    /// Rotation about the window centre by U(±r) degrees (0 = none; default 45): stripes,
+    /// grids and the edges of the mat then come at every angle, not only the few the
+    /// training backgrounds show. Configurations written before it existed read as 0.
     #[serde(default)]
     pub rotate: f64,
 }
@@ -381,7 +381,7 @@ impl Default for SamplingConfig {
             channel_shuffle: true,
             colour_gain: 0.2,
             saturation: 0.5,
-            rotate: 0.0,
+            rotate: 45.0,
         }
     }
 }

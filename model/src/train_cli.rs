@@ -25,7 +25,8 @@ pub enum LossArg {
 /// Augmentation choice on the command line.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
 pub enum AugmentArg {
-    /// Flips, transposes, brightness, channel permutations, colour gains and saturation.
+    /// Flips, transposes, rotations up to ±45°, brightness, channel permutations, colour
+    /// gains and saturation.
     Full,
     /// Horizontal flips and brightness only (the paper's).
     Basic,
@@ -106,8 +107,9 @@ pub struct TrainArgs {
     /// Width of the refinement's hidden 3×3 conv (default 16).
     #[arg(long)]
     pub refine_hidden: Option<usize>,
-    /// Crop augmentation: full (default; colour changes make unseen objects far less
-    /// foreign, see README) or basic (flips and brightness).
+    /// Crop augmentation: full (default; colour changes and rotations by up to ±45° make
+    /// unseen objects and backgrounds far less foreign, see README) or basic (flips and
+    /// brightness, as in the paper).
     #[arg(long, value_enum, default_value = "full")]
     pub augment: AugmentArg,
     /// Override the width of the mask head's hidden FC.
@@ -120,8 +122,8 @@ pub struct TrainArgs {
     /// burn's own ops keep barely more than one core busy at batch 32).
     #[arg(long, default_value_t = TrainConfig::default().threads)]
     pub threads: usize,
-    /// Rotate each crop (and its mask) by up to ± this many degrees (default: the sampling
-    /// default; 0 = off). Applies with either --augment.
+    /// Rotate each crop (and its mask) by up to ± this many degrees (default 45 with
+    /// --augment full, 0 with basic; 0 = off). Overrides either --augment.
     #[arg(long)]
     pub rotate: Option<f64>,
     /// Time budget in minutes: stop when it is spent even if --steps are not done; the
@@ -157,6 +159,7 @@ impl TrainArgs {
                 channel_shuffle: false,
                 colour_gain: 0.0,
                 saturation: 0.0,
+                rotate: 0.0,
                 ..sampling
             };
         }
@@ -287,4 +290,42 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
         cfg.batch as f64 / secs_per_step.max(1e-9)
     );
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use clap::Parser;
+
+    use super::*;
+
+    #[derive(Parser)]
+    struct Cli {
+        #[command(flatten)]
+        train: TrainArgs,
+    }
+
+    fn sampling(extra: &[&str]) -> SamplingConfig {
+        let mut argv = vec!["train", "--coco", "c", "--out", "o"];
+        argv.extend_from_slice(extra);
+        Cli::try_parse_from(argv)
+            .unwrap()
+            .train
+            .train_config()
+            .sampling
+    }
+
+    #[test]
+    fn augment_presets_set_the_rotation() {
+        let full = sampling(&[]);
+        assert_eq!(full.rotate, 45.0);
+        assert!(full.channel_shuffle && full.transpose);
+        let basic = sampling(&["--augment", "basic"]);
+        assert_eq!(basic.rotate, 0.0);
+        assert!(!basic.channel_shuffle && !basic.transpose && basic.flip);
+        assert_eq!(sampling(&["--rotate", "0"]).rotate, 0.0);
+        assert_eq!(
+            sampling(&["--augment", "basic", "--rotate", "30"]).rotate,
+            30.0
+        );
+    }
 }
