@@ -98,6 +98,15 @@ pub struct TrainConfig {
     /// of the machine; `train.json` and `data.json` record the steps actually taken.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub max_seconds: Option<f64>,
+    /// With the robust set loss: the share of the run (0..1, in steps or of the time budget)
+    /// whose mask batches train with cross-entropy against the given masks before the robust
+    /// set loss takes over. 0 = the robust set loss from the first step.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub rsl_after: f64,
+}
+
+fn is_zero(v: &f64) -> bool {
+    *v == 0.0
 }
 
 fn one_thread() -> usize {
@@ -126,6 +135,7 @@ impl Default for TrainConfig {
             queue: 4,
             threads: 2,
             max_seconds: None,
+            rsl_after: 0.0,
         }
     }
 }
@@ -181,6 +191,17 @@ impl TrainConfig {
         }
         if let MaskLoss::Rsl(p) = &self.loss {
             p.validate()?;
+        }
+        if self.rsl_after != 0.0 && self.loss == MaskLoss::Ce {
+            return Err(ModelError::Config(
+                "rsl_after (--rsl-after) needs the robust set loss (--loss rsl)".into(),
+            ));
+        }
+        if !(0.0..1.0).contains(&self.rsl_after) {
+            return Err(ModelError::Config(format!(
+                "rsl_after must be in 0..1 (a share of the run), got {}",
+                self.rsl_after
+            )));
         }
         Ok(())
     }
@@ -246,6 +267,8 @@ struct ShardJob {
     masks: Vec<u8>,
     /// The shard's share of the batch.
     weight: f64,
+    /// The mask loss of this step.
+    loss: MaskLoss,
 }
 
 /// What one shard of a step computed.
@@ -258,7 +281,7 @@ struct ShardOut {
 }
 
 /// Forward and backward over one shard.
-fn run_shard(job: ShardJob, loss: &MaskLoss, device: &Device) -> Result<ShardOut, ModelError> {
+fn run_shard(job: ShardJob, device: &Device) -> Result<ShardOut, ModelError> {
     let (n, s) = (job.n, job.crop);
     let x = Tensor::<4>::from_data(TensorData::new(job.images, [n, 3, s, s]), device);
     let net = job.net;
@@ -272,7 +295,7 @@ fn run_shard(job: ShardJob, loss: &MaskLoss, device: &Device) -> Result<ShardOut
         BatchKind::Mask => {
             let m2 = net.config().mask_size.pow(2);
             let logits = net.window_mask(x);
-            let target = match loss {
+            let target = match &job.loss {
                 MaskLoss::Ce => job.masks.iter().map(|&v| f32::from(v)).collect(),
                 MaskLoss::Rsl(p) => {
                     let q = logits
@@ -315,14 +338,14 @@ struct ShardWorker {
 }
 
 impl ShardWorker {
-    fn spawn(i: usize, loss: MaskLoss, device: Device) -> Result<Self, ModelError> {
+    fn spawn(i: usize, device: Device) -> Result<Self, ModelError> {
         let (jobs, job_rx) = sync_channel::<ShardJob>(1);
         let (result_tx, results) = sync_channel(1);
         let handle = std::thread::Builder::new()
             .name(format!("commonfate-train-{i}"))
             .spawn(move || {
                 for job in job_rx {
-                    if result_tx.send(run_shard(job, &loss, &device)).is_err() {
+                    if result_tx.send(run_shard(job, &device)).is_err() {
                         break;
                     }
                 }
@@ -518,7 +541,7 @@ impl Trainer {
         let device = Device::flex().autodiff();
         let net = net.to_device(&device).train();
         let workers = (1..cfg.threads)
-            .map(|i| ShardWorker::spawn(i, cfg.loss, device.clone()))
+            .map(|i| ShardWorker::spawn(i, device.clone()))
             .collect::<Result<_, _>>()?;
         Ok(Self {
             net,
@@ -544,7 +567,7 @@ impl Trainer {
         &self.net
     }
 
-    /// One optimizer step on `batch`: the batch is cut into `threads` contiguous shards whose
+    /// One optimizer step on `batch`: the batch is cut into `threads` interleaved shards whose
     /// gradients are computed at once (the first on this thread, the others on the trainer's
     /// worker threads), each shard's loss weighted by its share of the batch so the summed
     /// gradient is the gradient of the batch mean, and applied together.
@@ -575,9 +598,14 @@ impl Trainer {
             }
             _ => {}
         }
-        let lr = match self.progress {
-            Some(p) => self.cfg.lr_at_progress(self.step, p),
-            None => self.cfg.lr_at(self.step),
+        let progress = self
+            .progress
+            .unwrap_or(self.step as f64 / self.cfg.steps.max(1) as f64);
+        let lr = self.cfg.lr_at_progress(self.step, progress);
+        let loss = if progress < self.cfg.rsl_after {
+            MaskLoss::Ce
+        } else {
+            self.cfg.loss
         };
         let shards = (self.workers.len() + 1).min(b);
         let mut jobs = shard_indices(b, shards).into_iter().map(|idx| {
@@ -598,6 +626,7 @@ impl Trainer {
                 labels: Vec::with_capacity(idx.len()),
                 masks: Vec::new(),
                 weight: idx.len() as f64 / b as f64,
+                loss,
             };
             for &j in &idx {
                 job.images
@@ -615,7 +644,7 @@ impl Trainer {
         for (job, worker) in jobs.zip(&self.workers) {
             worker.send(job)?;
         }
-        let mut outs = vec![run_shard(own, &self.cfg.loss, &self.device)];
+        let mut outs = vec![run_shard(own, &self.device)];
         outs.extend(self.workers[..shards - 1].iter().map(ShardWorker::recv));
         let mut value = 0.0;
         let mut satisfied: Option<f64> = None;

@@ -77,6 +77,10 @@ pub struct TrainArgs {
     /// Robust set loss: maximum rounds.
     #[arg(long, default_value_t = 25)]
     pub rsl_rounds: usize,
+    /// Robust set loss: train the mask head with cross-entropy for this share of the run
+    /// (0..1) first, then with the robust set loss (0 = from the first step).
+    #[arg(long, default_value_t = 0.0)]
+    pub rsl_after: f64,
     /// Batch size.
     #[arg(long, default_value_t = 32)]
     pub batch: usize,
@@ -178,6 +182,7 @@ impl TrainArgs {
             seed: self.seed,
             threads: self.threads,
             max_seconds: self.minutes.map(|m| m * 60.0),
+            rsl_after: self.rsl_after,
             ..TrainConfig::default()
         }
     }
@@ -219,6 +224,8 @@ impl TrainArgs {
 pub fn run(args: TrainArgs) -> anyhow::Result<()> {
     let net_cfg = args.net_config()?;
     let cfg = args.train_config();
+    // Bad options fail before the (slow) loading of the images.
+    cfg.validate()?;
     let mut set = None;
     for dir in &args.coco {
         let s = DataSource::Coco { dir: dir.clone() }

@@ -311,3 +311,38 @@ fn a_time_budget_ends_the_run_and_drives_the_schedule() {
     assert_eq!(written.steps, steps);
     assert_eq!(written.max_seconds, Some(1.0));
 }
+
+#[test]
+fn the_robust_set_loss_can_start_after_a_cross_entropy_share() {
+    let (_dir, set) = synthetic_set(4, 80, 64, 12);
+    let cfg = NetConfig::tiny();
+    let mut sampler = Sampler::new(set, &cfg, &SamplingConfig::default(), 8).unwrap();
+    let batch = sampler.batch(BatchKind::Mask, 8);
+    let tc = TrainConfig {
+        rsl_after: 0.5,
+        ..tiny_train(8, MaskLoss::Rsl(RslParams::default()))
+    };
+    let mut trainer = Trainer::new(Net::new(&cfg, &Device::flex()).unwrap(), &tc).unwrap();
+    // Only robust-set-loss steps run the latent-target search and report how often it met b.
+    let searched: Vec<bool> = (0..8)
+        .map(|_| trainer.step(&batch).unwrap().rsl_satisfied.is_some())
+        .collect();
+    assert_eq!(
+        searched,
+        [false, false, false, false, true, true, true, true]
+    );
+
+    for (loss, after) in [
+        (MaskLoss::Rsl(RslParams::default()), 1.0),
+        (MaskLoss::Rsl(RslParams::default()), -0.1),
+        (MaskLoss::Rsl(RslParams::default()), f64::NAN),
+        (MaskLoss::Ce, 0.5),
+    ] {
+        let t = TrainConfig {
+            rsl_after: after,
+            loss,
+            ..TrainConfig::default()
+        };
+        assert!(t.validate().is_err(), "{loss:?} {after}");
+    }
+}
