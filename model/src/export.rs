@@ -192,6 +192,107 @@ impl Builder {
         self.node("Conv", vec![x, w, b], attrs, output)
     }
 
+    /// A 3×3 stride-1 convolution with padding 1 over a batch of small [N, C, M, M] images,
+    /// run as one convolution over a single tall image: every image gets a zero row above and
+    /// below, the N images are stacked vertically ([1, C, N·(M+2), M]), convolved with
+    /// padding only at the sides, and cut apart again. Same result as the plain `Conv`, but
+    /// tract runs a batch of small convolutions as one im2col and one small matrix product
+    /// per image, the tall image as one of each: the fast preset's mask graph on 32 windows
+    /// of 24×24 took 9.4 ms with plain convolutions and takes 3.4 ms (one thread).
+    fn conv3x3_stacked(
+        &mut self,
+        x: String,
+        mut spec: ConvSpec,
+        m: usize,
+    ) -> Result<String, ModelError> {
+        let (cin, cout) = (spec.dims[1] as i64, spec.dims[0] as i64);
+        if spec.dims[2..] != [3, 3] || spec.stride != [1, 1] || spec.pads != [1; 4] {
+            return Err(ModelError::Export(format!(
+                "a stacked convolution is 3×3, stride 1, padding 1; got {:?}, stride {:?}, pads {:?}",
+                spec.dims, spec.stride, spec.pads
+            )));
+        }
+        let (m, tall) = (m as i64, m as i64 + 2);
+        // ONNX Pad: [begin of every axis, end of every axis].
+        let rows = self.constant_i64("pad_rows", vec![0, 0, 1, 0, 0, 0, 1, 0]);
+        let x = self.node("Pad", vec![x, rows], vec![], None);
+        let x = self.node(
+            "Transpose",
+            vec![x],
+            vec![attr_ints("perm", &[1, 0, 2, 3])],
+            None,
+        );
+        let stack = self.constant_i64("stack", vec![1, cin, -1, m]);
+        let x = self.node("Reshape", vec![x, stack], vec![], None);
+        let y = if cout == 1 {
+            self.single_channel_taps(x, spec, m)
+        } else {
+            // Top, left, bottom, right: the zero rows already separate the images.
+            spec.pads = [0, 1, 0, 1];
+            self.conv(x, spec, None)
+        };
+        // The tall output lacks the last image's two bottom rows: pad them back, cut apart.
+        let tail = self.constant_i64("pad_tail", vec![0, 0, 0, 0, 0, 0, 2, 0]);
+        let y = self.node("Pad", vec![y, tail], vec![], None);
+        let unstack = self.constant_i64("unstack", vec![cout, -1, tall, m]);
+        let y = self.node("Reshape", vec![y, unstack], vec![], None);
+        let (starts, ends, axes) = (
+            self.constant_i64("starts", vec![0]),
+            self.constant_i64("ends", vec![m]),
+            self.constant_i64("axes", vec![2]),
+        );
+        let y = self.node("Slice", vec![y, starts, ends, axes], vec![], None);
+        Ok(self.node(
+            "Transpose",
+            vec![y],
+            vec![attr_ints("perm", &[1, 0, 2, 3])],
+            None,
+        ))
+    }
+
+    /// The stacked convolution's core for one output channel, on [1, C, H, M] with zero rows
+    /// between the images: a 1×1 convolution gives each of the 9 taps' weighted channel sum,
+    /// and the output is the sum of the 9 taps' shifted views ([1, 1, H−2, M]). tract's
+    /// matrix product with a single output row is as slow as one with 16.
+    fn single_channel_taps(&mut self, x: String, spec: ConvSpec, m: i64) -> String {
+        let cin = spec.dims[1];
+        // Tap t = 3·dy + dx of the kernel [1, C, 3, 3] becomes output channel t.
+        let w: Vec<f32> = (0..9)
+            .flat_map(|t| (0..cin).map(move |c| (t, c)))
+            .map(|(t, c)| spec.weight[c * 9 + t])
+            .collect();
+        let w = self.constant("w", w, &[9, cin, 1, 1]);
+        let attrs = vec![
+            attr_ints("kernel_shape", &[1, 1]),
+            attr_ints("strides", &[1, 1]),
+            attr_ints("pads", &[0, 0, 0, 0]),
+            attr_ints("dilations", &[1, 1]),
+            attr_int("group", 1),
+        ];
+        let taps = self.node("Conv", vec![x, w], attrs, None);
+        let sides = self.constant_i64("pad_sides", vec![0, 0, 0, 1, 0, 0, 0, 1]);
+        let taps = self.node("Pad", vec![taps, sides], vec![], None);
+        let axes = self.constant_i64("axes", vec![1, 2, 3]);
+        let mut sum = self.constant("b", spec.bias, &[1]);
+        for dy in 0..3i64 {
+            for dx in 0..3i64 {
+                let t = 3 * dy + dx;
+                // Rows dy .. H−2+dy; an end of i64::MAX means "to the end".
+                let end = if dy == 2 { i64::MAX } else { dy - 2 };
+                let starts = self.constant_i64("starts", vec![t, dy, dx]);
+                let ends = self.constant_i64("ends", vec![t + 1, end, dx + m]);
+                let view = self.node(
+                    "Slice",
+                    vec![taps.clone(), starts, ends, axes.clone()],
+                    vec![],
+                    None,
+                );
+                sum = self.node("Add", vec![sum, view], vec![], None);
+            }
+        }
+        sum
+    }
+
     fn relu(&mut self, x: String, output: Option<&str>) -> String {
         self.node("Relu", vec![x], vec![], output)
     }
@@ -414,9 +515,9 @@ pub fn mask_model(net: &Net) -> Result<ModelProto, ModelError> {
                 vec![attr_int("axis", 1)],
                 None,
             );
-            let h = g.conv(x, conv_spec(r1)?, None);
+            let h = g.conv3x3_stacked(x, conv_spec(r1)?, m)?;
             let h = g.relu(h, None);
-            let r = g.conv(h, conv_spec(r2)?, None);
+            let r = g.conv3x3_stacked(h, conv_spec(r2)?, m)?;
             g.node("Add", vec![coarse, r], vec![], Some("mask"));
             inputs.push(value_info(
                 "fine",
