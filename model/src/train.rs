@@ -143,7 +143,12 @@ impl Default for TrainConfig {
 impl TrainConfig {
     /// Learning rate at `step` (0-based): warm-up, then stepped down at the milestones.
     pub fn lr_at(&self, step: usize) -> f64 {
-        self.lr_at_progress(step, step as f64 / self.steps.max(1) as f64)
+        self.lr_at_progress(step, self.progress_at(step))
+    }
+
+    /// The share of a run without a time budget done at `step`.
+    fn progress_at(&self, step: usize) -> f64 {
+        step as f64 / self.steps.max(1) as f64
     }
 
     /// Learning rate at `step` (0-based) when a share `progress` (0..1) of the run is done:
@@ -600,7 +605,7 @@ impl Trainer {
         }
         let progress = self
             .progress
-            .unwrap_or(self.step as f64 / self.cfg.steps.max(1) as f64);
+            .unwrap_or_else(|| self.cfg.progress_at(self.step));
         let lr = self.cfg.lr_at_progress(self.step, progress);
         let loss = if progress < self.cfg.rsl_after {
             MaskLoss::Ce
