@@ -26,6 +26,10 @@ pub enum BenchCommand {
     /// The paper's Table 1 and 2×2 generalisation analysis on the sim: bottom-up, strong
     /// supervision, self-supervised CE / RSL / + human labels, 3 seeds; a markdown table.
     Experiments(crate::experiments::ExperimentsArgs),
+    /// The learning curve (paper Fig. 3a): the active loop at growing interaction budgets
+    /// through the fast in-process collection path, each stage continuing from the last
+    /// version, beside strong supervision, bottom-up, CE vs RSL and passive pairs.
+    Curve(crate::curve::CurveArgs),
 }
 
 /// `bench segment`.
@@ -65,6 +69,7 @@ pub fn run(cmd: BenchCommand) -> anyhow::Result<()> {
         BenchCommand::Train(a) => commonfate_model::train_bench::run(a),
         BenchCommand::Segment(a) => segment(a),
         BenchCommand::Experiments(a) => crate::experiments::run(a),
+        BenchCommand::Curve(a) => crate::curve::run(a),
     }
 }
 

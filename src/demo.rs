@@ -111,6 +111,15 @@ pub struct SplitScore {
     pub images: usize,
 }
 
+/// The bottom-up baseline's scores.
+#[derive(Debug, Clone, Serialize)]
+pub struct BottomUpScore {
+    /// Test split.
+    pub test: SplitScore,
+    /// Validation split.
+    pub val: SplitScore,
+}
+
 /// Pick success of the interactions acted on one version.
 #[derive(Debug, Clone, Serialize)]
 pub struct PickRate {
@@ -137,6 +146,9 @@ pub struct DemoReport {
     pub negative_labels: u64,
     /// Every evaluated version, in order.
     pub versions: Vec<VersionPoint>,
+    /// The bottom-up baseline (SNIC superpixels merged, no learning) on the same test and
+    /// validation images.
+    pub bottom_up: BottomUpScore,
     /// Pick success per version acted on.
     pub pick_rates: Vec<PickRate>,
     /// Training runs as `GET /training` lists them.
@@ -164,7 +176,8 @@ pub struct Evaluated {
     pub test_detections: Vec<CocoResult>,
 }
 
-fn score(r: &EvalReport) -> SplitScore {
+/// The scores of one evaluation report.
+pub fn score(r: &EvalReport) -> SplitScore {
     let recall = r
         .thresholds
         .iter()
@@ -325,6 +338,17 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
         test_dir,
         val: CocoDataset::load(&val_dir)?,
         val_dir,
+    };
+    status.set_message("bottom-up proposals on the test and validation images");
+    let bottom_up = BottomUpScore {
+        test: score(&crate::experiments::evaluate_bottom_up(
+            &evaluator.test_dir,
+            &evaluator.test,
+        )?),
+        val: score(&crate::experiments::evaluate_bottom_up(
+            &evaluator.val_dir,
+            &evaluator.val,
+        )?),
     };
 
     // 2. Passive pretraining (or an untrained start).
@@ -564,6 +588,7 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
         positive_labels: pos,
         negative_labels: neg,
         versions: points,
+        bottom_up,
         pick_rates,
         training,
         machine: machine(),
@@ -587,8 +612,15 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
     );
     if let (Some(a), Some(b)) = (first, last) {
         eprintln!(
-            "test split (unseen objects and backgrounds): AP@0.5 {:.3} ({}) -> {:.3} ({}), AP@0.3 {:.3} -> {:.3}",
-            a.test.ap50, a.version, b.test.ap50, b.version, a.test.ap30, b.test.ap30
+            "test split (unseen objects and backgrounds): AP@0.5 {:.3} ({}) -> {:.3} ({}), AP@0.3 {:.3} -> {:.3}; bottom-up {:.3} / {:.3}",
+            a.test.ap50,
+            a.version,
+            b.test.ap50,
+            b.version,
+            a.test.ap30,
+            b.test.ap30,
+            report.bottom_up.test.ap50,
+            report.bottom_up.test.ap30
         );
     }
     eprintln!("report: {}", args.out.join("report.html").display());

@@ -379,7 +379,7 @@ pub fn run(args: ExperimentsArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-fn evaluate_bottom_up(dir: &Path, gt: &CocoDataset) -> anyhow::Result<EvalReport> {
+pub(crate) fn evaluate_bottom_up(dir: &Path, gt: &CocoDataset) -> anyhow::Result<EvalReport> {
     let mut dets = Vec::new();
     for img in &gt.images {
         let path = CocoDataset::image_path(dir, img);

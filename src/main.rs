@@ -3,6 +3,8 @@
 use clap::{Parser, Subcommand};
 
 mod bench;
+mod collect;
+mod curve;
 mod demo;
 mod experiments;
 mod rearrange;
@@ -48,7 +50,8 @@ fn main() -> anyhow::Result<()> {
     let default = match cli.command {
         Command::Demo(_)
         | Command::Rearrange(_)
-        | Command::Bench(bench::BenchCommand::Experiments(_)) => "warn",
+        | Command::Bench(bench::BenchCommand::Experiments(_))
+        | Command::Bench(bench::BenchCommand::Curve(_)) => "warn",
         _ => "info",
     };
     // `serve` installs its own subscriber (text or JSON lines, `--log-json`).

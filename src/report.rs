@@ -38,9 +38,9 @@ fn register_font() -> bool {
     })
 }
 
-type Series<'a> = (&'a str, RGBColor, Vec<(f64, f64)>);
+pub(crate) type Series<'a> = (&'a str, RGBColor, Vec<(f64, f64)>);
 
-fn line_plot(
+pub(crate) fn line_plot(
     path: &Path,
     title: &str,
     x_label: &str,
@@ -284,6 +284,22 @@ pub fn write(
             ("test AP@0.3", RGBColor(0, 90, 200), pts(&|v| v.test.ap30)),
             ("test AP@0.5", RGBColor(200, 30, 30), pts(&|v| v.test.ap50)),
             ("val AP@0.5", RGBColor(120, 120, 120), pts(&|v| v.val.ap50)),
+            (
+                "bottom-up test AP@0.3",
+                RGBColor(120, 170, 230),
+                vec![
+                    (0.0, report.bottom_up.test.ap30),
+                    (x_max, report.bottom_up.test.ap30),
+                ],
+            ),
+            (
+                "bottom-up test AP@0.5",
+                RGBColor(230, 140, 140),
+                vec![
+                    (0.0, report.bottom_up.test.ap50),
+                    (x_max, report.bottom_up.test.ap50),
+                ],
+            ),
         ],
     )?;
     // Pick success of the interactions acted on each version, placed at the interactions
@@ -342,6 +358,11 @@ pub fn write(
             v.at_s
         ));
     }
+    let b = &report.bottom_up;
+    rows.push_str(&format!(
+        "<tr><td>bottom-up (no learning)</td><td>–</td><td>{:.3}</td><td>{:.3}</td><td>{:.3}</td><td>{:.3}</td><td>–</td></tr>\n",
+        b.test.ap30, b.test.ap50, b.test.recall_at_p50, b.val.ap50
+    ));
     let fonts = if register_font() {
         ""
     } else {

@@ -31,7 +31,7 @@ use std::sync::Arc;
 use std::sync::mpsc::{Receiver, SyncSender, sync_channel};
 use std::thread::JoinHandle;
 
-use commonfate_proto::coco::CocoDataset;
+use commonfate_proto::coco::{BackgroundWindow, CocoDataset};
 use commonfate_proto::mask::Mask;
 use image::RgbImage;
 use rand::{Rng, SeedableRng};
@@ -97,6 +97,9 @@ pub struct TrainImage {
     pub rgb: RgbImage,
     /// The objects (may be empty: such images give negatives only).
     pub objects: Vec<Instance>,
+    /// Windows known to be background (failed picks). An image that has any is otherwise
+    /// unlabelled: no random negative is drawn from it.
+    pub negatives: Vec<BackgroundWindow>,
     /// Per-channel mean in [0,1]: the fill for crop pixels outside the image.
     pub mean: [f32; 3],
 }
@@ -104,24 +107,68 @@ pub struct TrainImage {
 impl TrainImage {
     /// Builds an image record from full-image masks (empty masks are skipped).
     pub fn new(name: impl Into<String>, rgb: RgbImage, masks: &[Mask]) -> Self {
-        let mut sum = [0f64; 3];
-        for p in rgb.pixels() {
-            for (s, v) in sum.iter_mut().zip(p.0) {
-                *s += f64::from(v);
-            }
-        }
-        let n = (f64::from(rgb.width()) * f64::from(rgb.height())).max(1.0) * 255.0;
         Self {
             name: name.into(),
             objects: masks.iter().filter_map(Instance::from_mask).collect(),
-            mean: [
-                (sum[0] / n) as f32,
-                (sum[1] / n) as f32,
-                (sum[2] / n) as f32,
-            ],
+            negatives: Vec::new(),
+            mean: mean_rgb(&rgb),
             rgb,
         }
     }
+
+    /// A background-only record: the part of `rgb` around `window` that training can reach
+    /// (its crops, shifts, scales and rotations), with the window in the crop's coordinates
+    /// and the fill colour of the whole image. A failed pick then costs a few tens of KB
+    /// instead of a whole frame. `typical` is the object extent used when the window has
+    /// none.
+    pub fn background(
+        name: impl Into<String>,
+        rgb: &RgbImage,
+        window: BackgroundWindow,
+        typical: f64,
+    ) -> Self {
+        let mean = mean_rgb(rgb);
+        let size = window.size.unwrap_or(typical).max(1.0);
+        // A crop reaches 1.5 window sides of the object extent at the smallest jittered
+        // scale; 2.5 extents each side covers that with the shift and a 45° rotation.
+        let half = (2.5 * size).ceil();
+        let (iw, ih) = (f64::from(rgb.width()), f64::from(rgb.height()));
+        let x0 = (window.center[0] - half).floor().clamp(0.0, iw);
+        let y0 = (window.center[1] - half).floor().clamp(0.0, ih);
+        let x1 = (window.center[0] + half).ceil().clamp(x0, iw);
+        let y1 = (window.center[1] + half).ceil().clamp(y0, ih);
+        let (w, h) = ((x1 - x0) as u32, (y1 - y0) as u32);
+        let crop = if w == 0 || h == 0 {
+            RgbImage::from_pixel(1, 1, image::Rgb(mean.map(|m| (m * 255.0) as u8)))
+        } else {
+            image::imageops::crop_imm(rgb, x0 as u32, y0 as u32, w, h).to_image()
+        };
+        Self {
+            name: name.into(),
+            rgb: crop,
+            objects: Vec::new(),
+            negatives: vec![BackgroundWindow {
+                center: [window.center[0] - x0, window.center[1] - y0],
+                size: window.size,
+            }],
+            mean,
+        }
+    }
+}
+
+fn mean_rgb(rgb: &RgbImage) -> [f32; 3] {
+    let mut sum = [0f64; 3];
+    for p in rgb.pixels() {
+        for (s, v) in sum.iter_mut().zip(p.0) {
+            *s += f64::from(v);
+        }
+    }
+    let n = (f64::from(rgb.width()) * f64::from(rgb.height())).max(1.0) * 255.0;
+    [
+        (sum[0] / n) as f32,
+        (sum[1] / n) as f32,
+        (sum[2] / n) as f32,
+    ]
 }
 
 /// What a model was trained on (`data.json` of a model directory, together with the counts
@@ -134,6 +181,9 @@ pub struct DataInfo {
     pub images: usize,
     /// Object instances in the set.
     pub objects: usize,
+    /// Background windows (failed picks) in the set.
+    #[serde(default)]
+    pub negatives: usize,
 }
 
 /// One data source of a [`DataInfo`].
@@ -242,7 +292,9 @@ impl TrainSet {
                 masks.push(ann.mask().map_err(|e| data_err(e.to_string()))?);
                 annotations += 1;
             }
-            images.push(TrainImage::new(im.file_name.clone(), rgb, &masks));
+            let mut img = TrainImage::new(im.file_name.clone(), rgb, &masks);
+            img.negatives = im.negative_windows.clone();
+            images.push(img);
         }
         if images.is_empty() {
             return Err(data_err("no images".into()));
@@ -277,6 +329,7 @@ impl Dataset for TrainSet {
             sources: self.sources.clone(),
             images: self.images.len(),
             objects: self.images.iter().map(|i| i.objects.len()).sum(),
+            negatives: self.images.iter().map(|i| i.negatives.len()).sum(),
         }
     }
 }
@@ -318,6 +371,14 @@ pub struct SamplingConfig {
     /// training backgrounds show. Configurations written before it existed read as 0.
     #[serde(default)]
     pub rotate: f64,
+    /// Share of a score batch's negatives drawn from the data's background windows (failed
+    /// picks), when it has any; the rest are hard and random negatives as before.
+    #[serde(default = "default_background_fraction")]
+    pub background_fraction: f64,
+}
+
+fn default_background_fraction() -> f64 {
+    0.5
 }
 
 /// The augmentation of one crop (see the module notes), applied identically to its mask.
@@ -382,6 +443,7 @@ impl Default for SamplingConfig {
             colour_gain: 0.2,
             saturation: 0.5,
             rotate: 45.0,
+            background_fraction: default_background_fraction(),
         }
     }
 }
@@ -433,6 +495,13 @@ pub struct Sampler {
     with_objects: Vec<usize>,
     /// Object sizes over the set, for random negative scales.
     sizes: Vec<f64>,
+    /// The median object size: the extent of a background window that has none.
+    typical: f64,
+    /// Background windows `(image, index)` that no object of their image contradicts.
+    backgrounds: Vec<(usize, usize)>,
+    /// Images random negatives are drawn from: those without background windows (an image
+    /// with one is unlabelled apart from it).
+    random_pool: Vec<usize>,
 }
 
 impl std::fmt::Debug for Sampler {
@@ -468,14 +537,74 @@ impl Sampler {
                 message: "no object instance to train on".into(),
             });
         }
-        Ok(Self {
+        let random_pool: Vec<usize> = (0..data.len())
+            .filter(|&i| data.image(i).negatives.is_empty())
+            .collect();
+        let typical = {
+            let mut v = sizes.clone();
+            v.sort_by(f64::total_cmp);
+            v[v.len() / 2]
+        };
+        let mut s = Self {
+            typical,
             data,
             net: net.clone(),
             cfg: cfg.clone(),
             rng: ChaCha8Rng::seed_from_u64(seed),
             with_objects,
             sizes,
+            backgrounds: Vec::new(),
+            random_pool,
+        };
+        // A background window never overrides a positive: one that an object of its own
+        // image is near-positive for (at the window's own scale) is dropped.
+        for i in 0..s.data.len() {
+            for k in 0..s.data.image(i).negatives.len() {
+                let w = s.background_at(i, k, 0.0, [0.0, 0.0]);
+                if w.is_some_and(|w| s.clear_negative(i, &w)) {
+                    s.backgrounds.push((i, k));
+                }
+            }
+        }
+        Ok(s)
+    }
+
+    /// Background windows the sampler draws from (those no positive contradicts).
+    pub fn background_windows(&self) -> usize {
+        self.backgrounds.len()
+    }
+
+    /// Window `k` of image `img` at log2 scale offset `e` and shift `d` (network pixels).
+    fn background_at(&self, img: usize, k: usize, e: f64, d: [f64; 2]) -> Option<Window> {
+        let b = self.data.image(img).negatives.get(k)?;
+        let size = b.size.unwrap_or(self.typical);
+        let f = self.net.object_size * 2f64.powf(e) / size.max(1.0);
+        Some(Window {
+            cx: b.center[0] + d[0] / f,
+            cy: b.center[1] + d[1] / f,
+            f,
         })
+    }
+
+    /// A score negative at one of the data's background windows, jittered like a positive.
+    pub fn background_negative(&mut self) -> Option<(usize, Window)> {
+        if self.backgrounds.is_empty() {
+            return None;
+        }
+        let (img, k) = self.backgrounds[self.rng.random_range(0..self.backgrounds.len())];
+        let j = self.cfg.scale_jitter;
+        let s = self.cfg.pos_shift * self.unit();
+        for _ in 0..5 {
+            let e = self.rng.random_range(-j..=j);
+            let d = [self.rng.random_range(-s..=s), self.rng.random_range(-s..=s)];
+            if let Some(w) = self.background_at(img, k, e, d)
+                && self.clear_negative(img, &w)
+            {
+                return Some((img, w));
+            }
+        }
+        self.background_at(img, k, 0.0, [0.0, 0.0])
+            .map(|w| (img, w))
     }
 
     fn unit(&self) -> f64 {
@@ -499,7 +628,7 @@ impl Sampler {
     }
 
     /// Whether object `obj` is near-positive for window `w` (so `w` must not be a negative).
-    fn near_positive(&self, obj: &Instance, w: &Window) -> bool {
+    pub fn near_positive(&self, obj: &Instance, w: &Window) -> bool {
         let [ox, oy] = obj.centre();
         let l1 = ((ox - w.cx).abs() + (oy - w.cy).abs()) * w.f;
         let ratio = (obj.size() * w.f / self.net.object_size).log2().abs();
@@ -646,14 +775,22 @@ impl Sampler {
     }
 
     fn negative(&mut self) -> (usize, Window, Option<usize>) {
+        if !self.backgrounds.is_empty()
+            && self
+                .rng
+                .random_bool(self.cfg.background_fraction.clamp(0.0, 1.0))
+            && let Some((img, w)) = self.background_negative()
+        {
+            return (img, w, None);
+        }
         for _ in 0..200 {
             if self.rng.random_bool(self.cfg.hard_fraction) {
                 let (img, o) = self.random_object();
                 if let Some(w) = self.hard_negative(img, o) {
                     return (img, w, None);
                 }
-            } else {
-                let img = self.rng.random_range(0..self.data.len());
+            } else if !self.random_pool.is_empty() {
+                let img = self.random_pool[self.rng.random_range(0..self.random_pool.len())];
                 if let Some(w) = self.random_negative(img) {
                     return (img, w, None);
                 }
@@ -661,7 +798,7 @@ impl Sampler {
         }
         // Crowded set: zoom out until every object of a random image is far below the
         // canonical size (a wrong-scale negative by construction).
-        let img = self.rng.random_range(0..self.data.len());
+        let img = self.with_objects[self.rng.random_range(0..self.with_objects.len())];
         let im = self.data.image(img);
         let largest = im.objects.iter().map(Instance::size).fold(1.0, f64::max);
         let w = Window {
@@ -894,6 +1031,7 @@ pub mod synthetic {
                 object_ids: None,
                 camera: None,
                 split: None,
+                negative_windows: Vec::new(),
             });
             for m in &masks {
                 ds.annotations
@@ -1144,5 +1282,73 @@ mod tests {
             info.sources[0],
             SourceInfo::Coco { images: 3, .. }
         ));
+    }
+
+    #[test]
+    fn a_background_window_never_overrides_a_positive() {
+        let net = NetConfig::tiny();
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        let (img, masks) = synthetic::image(96, 80, 1, &mut rng);
+        let mut im = TrainImage::new("with-object", img.clone(), &masks);
+        let obj = im.objects[0].clone();
+        let on_object = BackgroundWindow {
+            center: obj.centre(),
+            size: Some(obj.size()),
+        };
+        im.negatives = vec![on_object];
+        // The only window contradicts the object: dropped, the positive stays.
+        let data: Arc<dyn Dataset> = Arc::new(TrainSet::from_images("x", vec![im]));
+        let mut s = Sampler::new(data, &net, &SamplingConfig::default(), 1).unwrap();
+        assert_eq!(s.background_windows(), 0);
+        assert!(s.background_negative().is_none());
+        let b = s.batch(BatchKind::Mask, 4);
+        assert!(b.labels.iter().all(|&l| l == 1.0));
+        assert!(
+            b.masks.iter().any(|&m| m == 1),
+            "the object is still a mask target"
+        );
+        // A background crop elsewhere is used, and its negatives keep clear of objects.
+        let far = TrainImage::background(
+            "failed-pick",
+            &img,
+            BackgroundWindow {
+                center: [5.0, 5.0],
+                size: Some(10.0),
+            },
+            10.0,
+        );
+        assert_eq!(far.negatives.len(), 1);
+        assert!(far.rgb.width() <= 96 && far.rgb.height() <= 80);
+        let plain = TrainImage::new("with-object", img.clone(), &masks);
+        let data: Arc<dyn Dataset> = Arc::new(TrainSet::from_images("y", vec![plain, far]));
+        let cfg = SamplingConfig {
+            background_fraction: 1.0,
+            ..SamplingConfig::default()
+        };
+        let mut s = Sampler::new(data, &net, &cfg, 1).unwrap();
+        assert_eq!(s.background_windows(), 1);
+        for _ in 0..20 {
+            let (img, w, _) = s.negative();
+            assert_eq!(img, 1, "every negative at the background window");
+            assert!(s.clear_negative(img, &w));
+            assert!((w.cx - 5.0).abs() * w.f <= s.cfg.pos_shift * s.unit() + 1e-9);
+        }
+        // No random negative is drawn from an image whose only label is a window.
+        assert_eq!(s.random_pool, vec![0]);
+    }
+
+    #[test]
+    fn coco_negative_windows_are_read() {
+        let dir = tempfile::tempdir().unwrap();
+        synthetic::write_coco(dir.path(), 2, 64, 48, 9).unwrap();
+        let mut ds = CocoDataset::load(dir.path()).unwrap();
+        ds.images[1].negative_windows = vec![BackgroundWindow {
+            center: [10.0, 12.0],
+            size: None,
+        }];
+        ds.save(dir.path()).unwrap();
+        let set = TrainSet::from_coco(dir.path()).unwrap();
+        assert_eq!(set.info().negatives, 1);
+        assert_eq!(set.image(1).negatives[0].center, [10.0, 12.0]);
     }
 }

@@ -766,6 +766,7 @@ mod tests {
             object_ids: None,
             camera: None,
             split: None,
+            negative_windows: Vec::new(),
         });
         for (i, m) in gts.iter().enumerate() {
             ds.annotations

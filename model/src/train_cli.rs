@@ -130,6 +130,11 @@ pub struct TrainArgs {
     /// --augment full, 0 with basic; 0 = off). Overrides either --augment.
     #[arg(long)]
     pub rotate: Option<f64>,
+    /// Share of the score head's negatives drawn from the data's background windows (the
+    /// `negative_windows` of failed picks in the COCO images, as `export --background-windows`
+    /// writes them), when it has any; 0 ignores them.
+    #[arg(long, default_value_t = 0.5, value_parser = parse_fraction)]
+    pub background_fraction: f64,
     /// Time budget in minutes: stop when it is spent even if --steps are not done; the
     /// learning-rate steps then fall at 60 % and 85 % of the budget (or of --steps, whichever
     /// comes first). The steps taken depend on the machine's speed.
@@ -170,6 +175,7 @@ impl TrainArgs {
         if let Some(r) = self.rotate {
             sampling.rotate = r;
         }
+        sampling.background_fraction = self.background_fraction;
         TrainConfig {
             steps: self.steps,
             sampling,
@@ -221,6 +227,14 @@ impl TrainArgs {
 }
 
 /// Runs `commonfate train`.
+fn parse_fraction(s: &str) -> Result<f64, String> {
+    match s.parse::<f64>() {
+        Ok(v) if (0.0..=1.0).contains(&v) => Ok(v),
+        Ok(v) => Err(format!("{v} is not in [0, 1]")),
+        Err(e) => Err(e.to_string()),
+    }
+}
+
 pub fn run(args: TrainArgs) -> anyhow::Result<()> {
     let net_cfg = args.net_config()?;
     let cfg = args.train_config();

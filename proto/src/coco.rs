@@ -94,6 +94,32 @@ pub struct CocoImage {
     /// Split name such as `train`, `val`, `test` (commonfate extra).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub split: Option<String>,
+    /// Windows known to hold no object (commonfate extra): where a robot acted on a
+    /// hypothesis and nothing moved. Training uses each as a score-head negative at that
+    /// place and scale; the rest of the image stays unlabelled.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub negative_windows: Vec<BackgroundWindow>,
+}
+
+/// A window labelled background: its centre in image pixels and the extent (max of width
+/// and height, pixels) of the object it was believed to be. `size` is `None` when no
+/// hypothesis told it (a random exploratory pick): training then uses the data's typical
+/// object size.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct BackgroundWindow {
+    /// Centre `[x, y]` in image pixels.
+    pub center: [f64; 2],
+    /// Extent in image pixels, or `None` for the canonical object size.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub size: Option<f64>,
+}
+
+impl BackgroundWindow {
+    /// Whether the window is usable: a finite centre and, when given, a finite positive size.
+    pub fn is_valid(&self) -> bool {
+        self.center.iter().all(|v| v.is_finite())
+            && self.size.is_none_or(|s| s.is_finite() && s > 0.0)
+    }
 }
 
 /// One instance annotation.
@@ -228,6 +254,12 @@ impl CocoDataset {
         for img in &self.images {
             if images.insert(img.id, img).is_some() {
                 return Err(CocoError::Invalid(format!("duplicate image id {}", img.id)));
+            }
+            if let Some(w) = img.negative_windows.iter().find(|w| !w.is_valid()) {
+                return Err(CocoError::Invalid(format!(
+                    "image {}: negative window {w:?} needs a finite centre and a positive size",
+                    img.id
+                )));
             }
         }
         let cats: HashSet<u32> = self.categories.iter().map(|c| c.id).collect();
@@ -365,6 +397,7 @@ mod tests {
             object_ids: Some(vec![4, 9]),
             camera: Some(0),
             split: Some("test".into()),
+            negative_windows: Vec::new(),
         });
         ds.images.push(CocoImage {
             id: 2,
@@ -375,6 +408,7 @@ mod tests {
             object_ids: None,
             camera: None,
             split: None,
+            negative_windows: Vec::new(),
         });
         let m = Mask::from_fn(6, 4, |x, y| x < 2 && y > 0);
         let mut a = CocoAnnotation::from_mask(1, 1, &m);

@@ -169,6 +169,10 @@ pub struct ChosenHypothesis {
     pub angle_rad: f64,
     /// Its area in pixels.
     pub area: u64,
+    /// The camera whose image was segmented (the bbox and centroid are in its pixels);
+    /// `None` = the first camera of `cameras`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub camera: Option<u32>,
 }
 
 impl From<&Hypothesis> for ChosenHypothesis {
@@ -180,6 +184,7 @@ impl From<&Hypothesis> for ChosenHypothesis {
             centroid: h.centroid,
             angle_rad: h.angle_rad,
             area: h.area,
+            camera: None,
         }
     }
 }
@@ -251,6 +256,14 @@ impl InteractionMeta {
             check_finite("hypothesis", &[h.score, h.angle_rad])?;
             check_finite("hypothesis.bbox", &h.bbox)?;
             check_finite("hypothesis.centroid", &h.centroid)?;
+            if let Some(c) = h.camera
+                && !seen.contains(&c)
+            {
+                return Err(invalid(
+                    "hypothesis.camera",
+                    format!("camera {c} is not in cameras"),
+                ));
+            }
         }
         if self.finished_at_ms < self.started_at_ms {
             return Err(invalid("finished_at_ms", "is before started_at_ms"));
@@ -364,6 +377,7 @@ mod tests {
                 centroid: [2.5, 4.0],
                 angle_rad: 0.3,
                 area: 12,
+                camera: Some(0),
             }),
             cameras: vec![
                 CameraMeta {

@@ -36,9 +36,15 @@ pub struct ExportArgs {
     /// Only `pick` or `place` examples.
     #[arg(long, value_parser = ["pick", "place"])]
     pub kind: Option<String>,
-    /// Also export negative examples (images without annotations).
+    /// Also export negative examples (images without annotations; failed picks carry
+    /// their `negative_windows`).
     #[arg(long)]
     pub include_negatives: bool,
+    /// Also export the failed picks with their `negative_windows` (background at the
+    /// window the robot acted on), which `train --coco` uses as score-head negatives; no
+    /// other negative. This is what a training run on the export wants.
+    #[arg(long)]
+    pub background_windows: bool,
 }
 
 fn runtime() -> anyhow::Result<tokio::runtime::Runtime> {
@@ -75,6 +81,7 @@ pub fn export(args: ExportArgs) -> anyhow::Result<()> {
                 }
             }),
             include_negatives: args.include_negatives,
+            background_windows: args.background_windows,
         };
         let ds = crate::export::export_coco(&store, &args.coco, &sel).await?;
         store.close().await;

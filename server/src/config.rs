@@ -188,19 +188,10 @@ impl ServerConfig {
 
     /// Loads the labeling parameters (`--label-config`), or the defaults.
     pub fn load_label_config(&self) -> anyhow::Result<LabelConfig> {
-        use anyhow::Context;
-        let cfg = match &self.label_config {
-            None => LabelConfig::default(),
-            Some(p) => {
-                let text = std::fs::read_to_string(p)
-                    .with_context(|| format!("reading label config {}", p.display()))?;
-                serde_json::from_str(&text)
-                    .with_context(|| format!("parsing label config {}", p.display()))?
-            }
-        };
-        cfg.validate()
-            .map_err(|e| anyhow::anyhow!("invalid label config: {e}"))?;
-        Ok(cfg)
+        match &self.label_config {
+            None => Ok(LabelConfig::default()),
+            Some(p) => LabelConfig::from_file(p).map_err(|e| anyhow::anyhow!(e)),
+        }
     }
 }
 

@@ -33,7 +33,7 @@ pub async fn export_coco(
     out: &Path,
     sel: &CocoSelection,
 ) -> anyhow::Result<CocoDataset> {
-    let rows = store.list_examples(&sel.filter()).await?;
+    let rows = sel.rows(store).await?;
     let ds = build_dataset(&rows, export_file_name);
     let images = out.join("images");
     std::fs::create_dir_all(&images).with_context(|| format!("creating {}", images.display()))?;

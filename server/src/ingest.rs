@@ -262,6 +262,7 @@ impl Parsed {
     /// Decodes every image within `limits`, checks sizes and pixels, labels each camera.
     pub fn label(self, limits: &IngestLimits, cfg: &LabelConfig) -> Result<Prepared, IngestError> {
         let labeler = cfg.fingerprint();
+        let scales = label::negatives::view_scales(&self.meta);
         let mut views = Vec::with_capacity(self.images.len());
         let mut blobs = Vec::new();
         let mut label_seconds = Vec::with_capacity(self.images.len());
@@ -292,13 +293,14 @@ impl Parsed {
                 }
             }
             let t0 = std::time::Instant::now();
+            let view_cfg = cfg.for_view(scales.get(&cam.camera).copied().flatten().unwrap_or(1.0));
             let examples = label::label_camera(
                 &decoded[0],
                 &decoded[1],
                 &decoded[2],
                 cam.pick_px,
                 cam.place_px,
-                cfg,
+                &view_cfg,
             );
             label_seconds.push(t0.elapsed().as_secs_f64());
             let mut labels = Vec::with_capacity(2);

@@ -6,11 +6,14 @@
 //! at a time: [`Scheduler::step`] does a whole run when one is due and is what tests call;
 //! [`Scheduler::spawn`] calls it in a loop.
 //!
-//! Data: positives only. A positive is an image (`before` of a pick, `after` of a place) with
-//! the one object the interaction moved; the other objects in it are unlabelled, so the
-//! sampler's random negatives may occasionally land on one — the label noise the paper lives
-//! with. Negative labels (nothing moved) carry no mask and are left out: an object-free image
-//! would teach that the whole scene is background.
+//! Data: the positives and the failed picks' background windows. A positive is an image
+//! (`before` of a pick, `after` of a place) with the one object the interaction moved; the
+//! other objects in it are unlabelled, so the sampler's random negatives may occasionally
+//! land on one — the label noise the paper lives with. A failed pick (no example of the
+//! interaction positive) is one background window per camera at the hypothesis acted on
+//! ([`crate::label::negatives`]), kept as a crop around it: a score-head negative there,
+//! never "the whole image is background". Other negatives (a place where nothing appeared)
+//! say nothing about a place the model proposed and are left out.
 
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -35,6 +38,9 @@ use crate::store::{ExampleFilter, ModelSource, NewTrainingRun, RunState, Store};
 /// Most positive examples one run trains on (the most recent ones): bounds its memory
 /// (≈ 0.45 MB per 430×350 image).
 pub const MAX_EXAMPLES: usize = 3000;
+
+/// Most background windows one run trains on (the most recent ones; each a small crop).
+pub const MAX_BACKGROUNDS: usize = 3000;
 
 /// The scheduler. Cheap to clone.
 #[derive(Debug, Clone)]
@@ -159,20 +165,24 @@ impl Scheduler {
     }
 
     async fn run(&self, upto: i64) -> anyhow::Result<StepOutcome> {
-        let rows: Vec<_> = self
+        let (mut rows, mut backgrounds): (Vec<_>, Vec<_>) = self
             .store
-            .list_examples(&ExampleFilter {
-                outcome: Some(Outcome::Positive),
-                ..ExampleFilter::default()
-            })
+            .list_examples(&ExampleFilter::default())
             .await?
             .into_iter()
-            .filter(|r| r.label.interaction_id as i64 <= upto && r.label.rle.is_some())
-            .collect();
+            .filter(|r| {
+                r.label.interaction_id as i64 <= upto
+                    && ((r.label.outcome == Outcome::Positive && r.label.rle.is_some())
+                        || r.negative_window.is_some())
+            })
+            .partition(|r| r.label.outcome == Outcome::Positive);
         if rows.is_empty() {
             return Ok(StepOutcome::NoPositives);
         }
-        let rows = rows[rows.len().saturating_sub(MAX_EXAMPLES)..].to_vec();
+        rows.drain(..rows.len().saturating_sub(MAX_EXAMPLES));
+        backgrounds.drain(..backgrounds.len().saturating_sub(MAX_BACKGROUNDS));
+        let n_backgrounds = backgrounds.len();
+        rows.extend(backgrounds);
         let seen = self.store.labelled_interactions_upto(upto).await?;
         let active = self.store.active_model_version().await?;
         let init_dir = active
@@ -188,12 +198,12 @@ impl Scheduler {
                 parent_id,
                 upto_interaction: upto,
                 examples: rows.len() as i64,
-                positives: rows.len() as i64,
+                positives: (rows.len() - n_backgrounds) as i64,
                 steps: steps as i64,
                 loss: loss.clone(),
             })
             .await?;
-        tracing::info!(run = run_id, examples = rows.len(), interactions = seen, upto, parent = ?parent_id, "training run started");
+        tracing::info!(run = run_id, examples = rows.len(), backgrounds = n_backgrounds, interactions = seen, upto, parent = ?parent_id, "training run started");
         let work = self
             .config
             .data
@@ -254,10 +264,18 @@ impl Scheduler {
     ) -> anyhow::Result<(RunState, String, serde_json::Value, Option<String>)> {
         // Decode the examples (blocking: PNG decoding of up to MAX_EXAMPLES images).
         let blobs = self.store.blobs().clone();
-        let n_rows = rows.len();
+        let n_rows = rows.iter().filter(|r| r.negative_window.is_none()).count();
+        let n_backgrounds = rows.len() - n_rows;
         let rows = rows.to_vec();
         let set = tokio::task::spawn_blocking(move || -> anyhow::Result<TrainSet> {
             let mut images = Vec::with_capacity(rows.len());
+            // The crop around a background window without an extent: the positives' median.
+            let mut extents: Vec<f64> = rows
+                .iter()
+                .filter_map(|r| r.label.bbox.map(|b| b[2].max(b[3])))
+                .collect();
+            extents.sort_by(f64::total_cmp);
+            let typical = extents.get(extents.len() / 2).copied().unwrap_or(64.0);
             for r in &rows {
                 let bytes = blobs
                     .get(&r.image_sha256)?
@@ -265,6 +283,15 @@ impl Scheduler {
                 let rgb = image::load_from_memory(&bytes)
                     .with_context(|| format!("decoding the image of label {}", r.label.id))?
                     .to_rgb8();
+                if let Some(w) = r.negative_window {
+                    images.push(TrainImage::background(
+                        format!("label-{}", r.label.id),
+                        &rgb,
+                        w,
+                        typical,
+                    ));
+                    continue;
+                }
                 let rle = r.label.rle.as_ref().context("positive without a mask")?;
                 let mask =
                     Mask::from_rle(rle).with_context(|| format!("mask of label {}", r.label.id))?;
@@ -350,6 +377,7 @@ impl Scheduler {
                     interactions_seen: Some(seen),
                     data: Some(serde_json::json!({
                         "positives": n_rows,
+                        "background_windows": n_backgrounds,
                         "upto_interaction": upto,
                     })),
                     metrics: metrics.clone(),

@@ -117,7 +117,10 @@ pub fn plan(
             (
                 PickSource::Hypothesis {
                     model_version: version.to_string(),
-                    hypothesis: ChosenHypothesis::from(h),
+                    hypothesis: ChosenHypothesis {
+                        camera: Some(cam as u32),
+                        ..ChosenHypothesis::from(h)
+                    },
                 },
                 px,
                 arena,

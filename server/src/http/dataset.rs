@@ -31,9 +31,14 @@ pub struct CocoQuery {
     pub camera: Option<u32>,
     /// `pick` or `place` examples only.
     pub kind: Option<String>,
-    /// Also list negative examples (images without annotations).
+    /// Also list negative examples (images without annotations; failed picks carry their
+    /// `negative_windows`).
     #[serde(default)]
     pub include_negatives: bool,
+    /// Also list the failed picks' images with their `negative_windows` (the negatives a
+    /// training run uses), but no other negative.
+    #[serde(default)]
+    pub background_windows: bool,
 }
 
 /// Which examples a COCO export holds.
@@ -45,18 +50,39 @@ pub struct CocoSelection {
     pub kind: Option<ExampleKind>,
     /// Include negatives as images without annotations.
     pub include_negatives: bool,
+    /// Include the negatives that carry a background window (failed picks), with it.
+    pub background_windows: bool,
 }
 
 impl CocoSelection {
     /// The store filter for this selection.
     pub fn filter(&self) -> ExampleFilter {
         ExampleFilter {
-            outcome: (!self.include_negatives).then_some(Outcome::Positive),
+            outcome: (!self.include_negatives && !self.background_windows)
+                .then_some(Outcome::Positive),
             camera: self.camera,
             kind: self.kind,
             after_id: None,
             limit: None,
         }
+    }
+
+    /// Whether a listed row belongs to the selection (the store filter cannot tell which
+    /// negatives carry a window).
+    pub fn keeps(&self, r: &ExampleRow) -> bool {
+        r.label.outcome == Outcome::Positive
+            || self.include_negatives
+            || (self.background_windows && r.negative_window.is_some())
+    }
+
+    /// The selected rows of the store.
+    pub async fn rows(
+        &self,
+        store: &crate::store::Store,
+    ) -> Result<Vec<ExampleRow>, crate::store::StoreError> {
+        let mut rows = store.list_examples(&self.filter()).await?;
+        rows.retain(|r| self.keeps(r));
+        Ok(rows)
     }
 }
 
@@ -84,6 +110,7 @@ pub fn build_dataset(
             object_ids: None,
             camera: Some(r.label.camera),
             split: None,
+            negative_windows: r.negative_window.into_iter().collect(),
         });
         if r.label.outcome == Outcome::Positive
             && let (Some(rle), Some(bbox)) = (&r.label.rle, r.label.bbox)
@@ -141,8 +168,9 @@ pub async fn coco(
         camera: q.camera,
         kind,
         include_negatives: q.include_negatives,
+        background_windows: q.background_windows,
     };
-    let rows = state.store.list_examples(&sel.filter()).await?;
+    let rows = sel.rows(&state.store).await?;
     let base = headers
         .get(axum::http::header::HOST)
         .and_then(|h| h.to_str().ok())

@@ -31,6 +31,7 @@
 //!    the window is treated as a scene-wide change (lighting, camera knock) ⇒ negative.
 
 pub mod morph;
+pub mod negatives;
 
 use image::RgbImage;
 use serde::{Deserialize, Serialize};
@@ -74,6 +75,11 @@ pub struct LabelConfig {
     pub fill_holes: bool,
     /// A component covering more than this fraction of the window is a scene-wide change.
     pub max_area_fraction: f32,
+    /// Scale `min_area` to each camera by the square of its view's scale against the camera
+    /// that was segmented ([`negatives::view_scales`]): an oblique camera that sees the
+    /// object at half the size needs a quarter of the pixels. `min_area` holds for the
+    /// segmented camera.
+    pub scale_min_area: bool,
 }
 
 impl Default for LabelConfig {
@@ -95,6 +101,7 @@ impl Default for LabelConfig {
             max_point_distance: 25.0,
             fill_holes: true,
             max_area_fraction: 0.6,
+            scale_min_area: true,
         }
     }
 }
@@ -107,6 +114,27 @@ impl LabelConfig {
         let json = serde_json::to_vec(self).expect("LabelConfig serialises; this is a bug");
         let digest = sha2::Sha256::digest(json);
         format!("framediff-v1-{}", hex(&digest[..6]))
+    }
+
+    /// The parameters for a camera whose view has `scale` (linear, against the segmented
+    /// camera): `min_area` × scale² when `scale_min_area` is set.
+    pub fn for_view(&self, scale: f64) -> LabelConfig {
+        let mut c = self.clone();
+        if self.scale_min_area && scale.is_finite() && scale > 0.0 {
+            c.min_area = ((self.min_area as f64) * scale * scale).round().max(1.0) as u64;
+        }
+        c
+    }
+
+    /// Reads a JSON file of parameters (missing fields take their defaults) and validates it.
+    pub fn from_file(path: &std::path::Path) -> Result<LabelConfig, String> {
+        let text = std::fs::read_to_string(path)
+            .map_err(|e| format!("reading label config {}: {e}", path.display()))?;
+        let cfg: LabelConfig = serde_json::from_str(&text)
+            .map_err(|e| format!("parsing label config {}: {e}", path.display()))?;
+        cfg.validate()
+            .map_err(|e| format!("invalid label config {}: {e}", path.display()))?;
+        Ok(cfg)
     }
 
     /// Reject parameters that cannot label anything.

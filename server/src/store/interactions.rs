@@ -6,7 +6,7 @@ use commonfate_proto::wire::{CameraLabels, InteractionMeta, InteractionRecord, L
 use sqlx::{QueryBuilder, Row, Sqlite};
 
 use super::{Store, StoreError};
-use crate::label::{ExampleKind, Outcome};
+use crate::label::{ExampleKind, Outcome, Reason};
 
 /// One label to store (computed by the ingest layer).
 #[derive(Debug, Clone)]
@@ -170,6 +170,10 @@ pub struct ExampleRow {
     pub background: Option<String>,
     /// Robot.
     pub robot_id: String,
+    /// For a pick negative of an interaction none of whose examples is positive: the
+    /// window the robot acted on, now known to be background
+    /// ([`crate::label::negatives`]).
+    pub negative_window: Option<commonfate_proto::coco::BackgroundWindow>,
 }
 
 /// Filters of [`Store::list_examples`].
@@ -193,6 +197,22 @@ fn parse_kind(s: &str) -> Result<ExampleKind, StoreError> {
         "place" => Ok(ExampleKind::Place),
         o => Err(StoreError::Corrupt(format!("label kind {o:?}"))),
     }
+}
+
+/// `kind outcome reason` triples, comma separated (the labels of one interaction).
+fn parse_siblings(s: &str) -> Result<Vec<(ExampleKind, Outcome, Reason)>, StoreError> {
+    s.split(',')
+        .filter(|t| !t.is_empty())
+        .map(|t| {
+            let mut it = t.split(' ');
+            let (Some(k), Some(o), Some(r)) = (it.next(), it.next(), it.next()) else {
+                return Err(StoreError::Corrupt(format!("label triple {t:?}")));
+            };
+            let reason: Reason = serde_json::from_value(serde_json::Value::String(r.into()))
+                .map_err(|e| StoreError::Corrupt(format!("label reason {r:?}: {e}")))?;
+            Ok((parse_kind(k)?, parse_outcome(o)?, reason))
+        })
+        .collect()
 }
 
 fn parse_outcome(s: &str) -> Result<Outcome, StoreError> {
@@ -517,7 +537,11 @@ impl Store {
         let mut qb: QueryBuilder<Sqlite> = QueryBuilder::new(format!(
             "SELECT {LABEL_COLS}, v.width, v.height, v.media_type, \
              CASE l.kind WHEN 'pick' THEN v.before_sha256 ELSE v.after_sha256 END AS image_sha256, \
-             i.background, i.robot_id \
+             i.background, i.robot_id, \
+             CASE WHEN l.kind = 'pick' AND l.outcome = 'negative' THEN i.meta_json END AS negative_meta, \
+             CASE WHEN l.kind = 'pick' AND l.outcome = 'negative' THEN \
+               (SELECT group_concat(p.kind || ' ' || p.outcome || ' ' || p.reason, ',') \
+                FROM labels p WHERE p.interaction_id = l.interaction_id) END AS siblings \
              FROM labels l JOIN views v ON v.interaction_id = l.interaction_id AND v.camera = l.camera \
              JOIN interactions i ON i.id = l.interaction_id WHERE 1=1"
         ));
@@ -540,8 +564,25 @@ impl Store {
         let rows = qb.build().fetch_all(&self.pool).await?;
         rows.iter()
             .map(|r| -> Result<ExampleRow, StoreError> {
+                let label = label_from_row(r)?;
+                let siblings: Option<String> = r.try_get("siblings")?;
+                let negative_window = match r.try_get::<Option<String>, _>("negative_meta")? {
+                    Some(json) => {
+                        let examples = parse_siblings(siblings.as_deref().unwrap_or(""))?;
+                        let meta: InteractionMeta = serde_json::from_str(&json).map_err(|e| {
+                            StoreError::Corrupt(format!(
+                                "meta of interaction {}: {e}",
+                                label.interaction_id
+                            ))
+                        })?;
+                        crate::label::negatives::background_windows(&meta, &examples)
+                            .remove(&label.camera)
+                    }
+                    None => None,
+                };
                 Ok(ExampleRow {
-                    label: label_from_row(r)?,
+                    negative_window,
+                    label,
                     width: r.try_get::<i64, _>("width")? as u32,
                     height: r.try_get::<i64, _>("height")? as u32,
                     image_sha256: r.try_get("image_sha256")?,
@@ -741,6 +782,49 @@ mod tests {
         assert!(rec.labels[0].pick.positive && rec.labels[0].place.positive);
         assert_eq!(rec.labels[0].pick.mask_area, 1200);
         assert!(s.get_interaction(id + 1).await.unwrap().is_none());
+    }
+
+    #[sqlx::test(migrations = "../migrations")]
+    async fn a_failed_pick_is_one_background_window_at_the_hypothesis(pool: SqlitePool) {
+        let (s, _d) = store(pool);
+        let hyp = commonfate_proto::wire::ChosenHypothesis {
+            id: 3,
+            score: 0.7,
+            bbox: [4.0, 6.0, 12.0, 8.0],
+            centroid: [10.0, 10.0],
+            angle_rad: 0.0,
+            area: 80,
+            camera: Some(0),
+        };
+        // Nothing moved: pick and place negative.
+        let mut failed = new("k-neg", "r1", "wood", 1000, false);
+        failed.meta.hypothesis = Some(hyp.clone());
+        s.insert_interaction(&failed).await.unwrap();
+        // Something moved on the pick but not at the place: no background window.
+        let mut moved = new("k-pos", "r1", "wood", 2000, false);
+        moved.meta.hypothesis = Some(hyp);
+        moved.views[0].labels[0].outcome = Outcome::Positive;
+        s.insert_interaction(&moved).await.unwrap();
+        let rows = s.list_examples(&ExampleFilter::default()).await.unwrap();
+        assert_eq!(rows.len(), 4);
+        let windows: Vec<_> = rows
+            .iter()
+            .filter_map(|r| r.negative_window.map(|w| (r, w)))
+            .collect();
+        assert_eq!(windows.len(), 1, "exactly one background window");
+        let (row, w) = windows[0];
+        assert_eq!(row.label.kind, ExampleKind::Pick);
+        assert_eq!(row.label.outcome, Outcome::Negative);
+        assert_eq!(row.image_sha256, sha256_hex(b"b"), "on the before image");
+        assert_eq!(w.center, [10.0, 10.0]);
+        assert_eq!(w.size, Some(12.0));
+        // The positive of the other interaction is untouched.
+        let pos: Vec<_> = rows
+            .iter()
+            .filter(|r| r.label.outcome == Outcome::Positive)
+            .collect();
+        assert_eq!(pos.len(), 1);
+        assert!(pos[0].negative_window.is_none());
     }
 
     #[sqlx::test(migrations = "../migrations")]

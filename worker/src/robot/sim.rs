@@ -54,6 +54,18 @@ impl SimRobot {
     pub fn world(&self) -> &World {
         &self.world
     }
+
+    /// Camera `cam`'s image as pixels, without the PNG encoding of [`Robot::capture`] (the
+    /// in-process collection path).
+    pub fn capture_rgb(&mut self, cam: usize) -> Result<image::RgbImage, RobotError> {
+        if cam >= self.cameras {
+            return Err(RobotError::NoSuchCamera {
+                camera: cam,
+                count: self.cameras,
+            });
+        }
+        Ok(self.world.capture(cam))
+    }
 }
 
 fn outcome_tag(o: PickOutcome) -> &'static str {

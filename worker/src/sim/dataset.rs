@@ -343,6 +343,7 @@ pub fn write_dataset(
                         object_ids: Some(smp.scene.objects.iter().map(|o| o.id).collect()),
                         camera: Some(smp.camera as u32),
                         split: Some(spec.split_name()),
+                        negative_windows: Vec::new(),
                     };
                     slots.lock().expect("lock poisoned; this is a bug")[i] = Some((img, smp.masks));
                     progress();

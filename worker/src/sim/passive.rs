@@ -140,6 +140,7 @@ pub fn record_passive(
             object_ids: None,
             camera: Some(cam as u32),
             split: Some("passive".into()),
+            negative_windows: Vec::new(),
         };
         let mut n = 0;
         for comp in motion.components(true) {

@@ -149,6 +149,60 @@ pub(crate) fn masks_from_ids(scene: &Scene, ids: &[u32]) -> Vec<(u32, Mask)> {
         .collect()
 }
 
+/// The per-pixel brightness of `light` in camera `cam` (vignetting × gain × the soft spot),
+/// which only changes with the light: kept per thread for the last light of each camera, so
+/// a sequence of captures under one light computes it once.
+fn light_factor(cam: usize, light: &super::scene::Light) -> Arc<Vec<f32>> {
+    type Key = [u64; 5];
+    thread_local! {
+        static LAST: std::cell::RefCell<Vec<Option<(Key, Arc<Vec<f32>>)>>> =
+            const { std::cell::RefCell::new(Vec::new()) };
+    }
+    let key: Key = [
+        light.gain.to_bits(),
+        light.spot[0].to_bits(),
+        light.spot[1].to_bits(),
+        light.spot_radius.to_bits(),
+        light.spot_strength.to_bits(),
+    ];
+    let key_exact = (
+        light.gain,
+        light.spot,
+        light.spot_radius,
+        light.spot_strength,
+    );
+    LAST.with(|last| {
+        let mut last = last.borrow_mut();
+        if last.len() <= cam {
+            last.resize(cam + 1, None);
+        }
+        if let Some((k, f)) = &last[cam]
+            && *k == key
+        {
+            return f.clone();
+        }
+        let (gain, spot, radius, strength) = key_exact;
+        let camera = &rig()[cam];
+        let gain = gain as f32;
+        let spot = [spot[0] as f32, spot[1] as f32];
+        let inv2r2 = (1.0 / (2.0 * radius * radius)) as f32;
+        let spot_k = strength as f32;
+        let f: Arc<Vec<f32>> = Arc::new(
+            camera
+                .arena_of_pixel
+                .iter()
+                .zip(&camera.base_gain)
+                .map(|(p, g)| {
+                    let d2 = (p[0] - spot[0]).powi(2) + (p[1] - spot[1]).powi(2);
+                    g * gain * (1.0 + spot_k * (-d2 * inv2r2).exp())
+                })
+                .collect(),
+        );
+        last[cam] = Some((key, f.clone()));
+        f
+    })
+}
+
 /// Renders `scene` through camera `cam`; returns the image and its id map.
 pub(crate) fn render(scene: &Scene, cam: usize, noise: Noise) -> (RgbImage, Vec<u32>) {
     let camera = &rig()[cam];
@@ -214,21 +268,16 @@ pub(crate) fn render(scene: &Scene, cam: usize, noise: Noise) -> (RgbImage, Vec<
         (light.tint[1] * camera.light.tint[1]) as f32,
         (light.tint[2] * camera.light.tint[2]) as f32,
     ];
-    let gain = light.gain as f32;
-    let spot = [light.spot[0] as f32, light.spot[1] as f32];
-    let inv2r2 = (1.0 / (2.0 * light.spot_radius * light.spot_radius)) as f32;
-    let spot_k = light.spot_strength as f32;
     let sigma = (noise.sigma * camera.light.noise_scale) as f32;
     let table = normal_table();
+    let factor = light_factor(cam, light);
     let mut out = vec![0u8; n * 3];
-    for (i, ((o, c), (p, g))) in out
+    for (i, ((o, c), &f)) in out
         .chunks_exact_mut(3)
         .zip(&rgb)
-        .zip(camera.arena_of_pixel.iter().zip(&camera.base_gain))
+        .zip(factor.iter())
         .enumerate()
     {
-        let d2 = (p[0] - spot[0]).powi(2) + (p[1] - spot[1]).powi(2);
-        let f = g * gain * (1.0 + spot_k * (-d2 * inv2r2).exp());
         let h = mix64(noise.seed ^ (i as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15));
         for ch in 0..3 {
             let z = table[((h >> (ch * 12)) & 0xfff) as usize];

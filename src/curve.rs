@@ -1,0 +1,913 @@
+//! `commonfate bench curve`: the learning curve of the active loop (the paper's Fig. 3a) and
+//! its comparisons, at interaction budgets of the paper's order on 2 cores.
+//!
+//! 1. Render the test split (test objects on test backgrounds) and the validation split;
+//!    score the bottom-up baseline on both.
+//! 2. Passive pretraining (objects moved by someone else, labelled by frame difference): the
+//!    first version.
+//! 3. Stages at growing budgets (cumulative interactions, default 250, 1000, 4000, 16000):
+//!    the sim robots collect the new interactions on the previous version's hypotheses
+//!    through the fast in-process path ([`crate::collect`]), the examples join a pool
+//!    (every positive and every failed pick's background window; past `--max-images` a
+//!    uniform reservoir), and the next version trains *from the previous one* for steps in
+//!    proportion to the new interactions. Every version is scored on both splits, with the
+//!    robots' pick success on it and test recall at precision ≥ 0.5.
+//! 4. Beside it: strong supervision on as many sim scenes with every mask (same steps,
+//!    same chain), CE vs RSL at the largest budget over `--loss-seeds` (the last stage
+//!    retrained from the same parent), and passive pairs at `--passive-budget` against the
+//!    active version of that budget.
+//!
+//! Writes `OUT/curve.json`, `OUT/curve.md` and `OUT/curve-ap30.png`, `OUT/curve-ap50.png`.
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use anyhow::Context;
+use clap::Args;
+use commonfate_model::config::NetConfig;
+use commonfate_model::data::{Dataset, Instance, Sampler, SamplingConfig, TrainImage, TrainSet};
+use commonfate_model::loss::MaskLoss;
+use commonfate_model::proposals::{ProposalEngine, ProposalOptions};
+use commonfate_model::runtime::RuntimeOptions;
+use commonfate_model::train::{RunOptions, TrainConfig};
+use commonfate_proto::coco::CocoDataset;
+use commonfate_worker::sim::Split;
+use commonfate_worker::sim::dataset::{DatasetSpec, Preset, write_dataset};
+use indicatif::{ProgressBar, ProgressStyle};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::Serialize;
+
+use crate::collect::{CollectOptions, CollectStats, Positive, collect};
+use crate::demo::{SplitScore, score};
+
+/// The learning curve and its comparisons (see the module documentation).
+#[derive(Debug, Clone, Args)]
+pub struct CurveArgs {
+    /// Output directory (sets, models, tables, plots).
+    #[arg(long, default_value = "commonfate-curve")]
+    pub out: PathBuf,
+    /// Replace --out if it exists.
+    #[arg(long)]
+    pub force: bool,
+    /// Cumulative interaction budgets, one stage each, comma separated and increasing.
+    #[arg(long, value_delimiter = ',', default_value = "250,1000,4000,16000")]
+    pub budgets: Vec<u64>,
+    /// Seed of the worlds, the policy and training.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Mask loss of the active chain: `rsl` (robust set loss) or `ce`.
+    #[arg(long, default_value = "rsl")]
+    pub loss: String,
+    /// Training steps per new interaction of a stage (training grows with the data).
+    #[arg(long, default_value_t = 0.3)]
+    pub steps_per_interaction: f64,
+    /// Fewest training steps of a stage.
+    #[arg(long, default_value_t = 200)]
+    pub min_steps: usize,
+    /// Positive examples kept in the pool (a uniform reservoir beyond; ≈ 0.45 MB each).
+    #[arg(long, default_value_t = 8000)]
+    pub max_images: usize,
+    /// Background windows kept in the pool (small crops).
+    #[arg(long, default_value_t = 8000)]
+    pub max_backgrounds: usize,
+    /// Share of the score head's negatives drawn from background windows (0 = none).
+    #[arg(long, default_value_t = 0.5)]
+    pub background_fraction: f64,
+    /// Collector threads (one sim robot and one single-threaded engine each).
+    #[arg(long, default_value_t = 2)]
+    pub workers: usize,
+    /// Scales the robots' segmentation scans (comma separated; `--policy-scales` alone: the
+    /// model's own).
+    #[arg(long, value_delimiter = ',', num_args = 0.., default_value = "1.19")]
+    pub policy_scales: Vec<f64>,
+    /// Windows the robots' segmentation sends to the mask head (the policy needs 10
+    /// hypotheses, not the 150 of an evaluation).
+    #[arg(long, default_value_t = 40)]
+    pub policy_windows: usize,
+    /// Passive pretraining pairs (the first version).
+    #[arg(long, default_value_t = 200)]
+    pub passive: usize,
+    /// Passive pretraining steps.
+    #[arg(long, default_value_t = 300)]
+    pub passive_steps: usize,
+    /// Test images (test objects on test backgrounds).
+    #[arg(long, default_value_t = 200)]
+    pub test_images: usize,
+    /// Validation images.
+    #[arg(long, default_value_t = 30)]
+    pub val_images: usize,
+    /// Skip the strong-supervision chain.
+    #[arg(long)]
+    pub no_strong: bool,
+    /// Seeds of the CE vs RSL comparison at the largest budget (`--loss-seeds` alone: skip).
+    #[arg(long, value_delimiter = ',', num_args = 0.., default_value = "1,2,3")]
+    pub loss_seeds: Vec<u64>,
+    /// Beside CE and RSL at the largest budget, also RSL without the background windows
+    /// (`--background-fraction 0`) for every seed of --loss-seeds: what the failed picks add.
+    #[arg(long)]
+    pub ablate_windows: bool,
+    /// Budget at which passive pairs are compared with the active loop (0 = skip; must be
+    /// one of --budgets).
+    #[arg(long, default_value_t = 1000)]
+    pub passive_budget: u64,
+    /// Network preset.
+    #[arg(long, default_value = "fast")]
+    pub preset: String,
+    /// Labeling parameters as JSON (the server's `--label-config` format; missing fields
+    /// take their defaults).
+    #[arg(long)]
+    pub label_config: Option<PathBuf>,
+}
+
+/// One scored model.
+#[derive(Debug, Clone, Serialize)]
+pub struct Point {
+    /// Which chain: `active`, `strong`, `passive-pairs`, `bottom-up`, `loss-ce`, `loss-rsl`.
+    pub chain: String,
+    /// Interactions (or labelled scenes, or passive pairs) it was trained on.
+    pub budget: u64,
+    /// Training steps of its chain so far.
+    pub steps: usize,
+    /// Seed.
+    pub seed: u64,
+    /// Test split.
+    pub test: SplitScore,
+    /// Validation split.
+    pub val: SplitScore,
+    /// Seconds its training took.
+    pub train_seconds: f64,
+}
+
+/// One stage's collection.
+#[derive(Debug, Clone, Serialize)]
+pub struct Stage {
+    /// Cumulative budget at its end.
+    pub budget: u64,
+    /// Version acted on.
+    pub acted_on: String,
+    /// Collection statistics.
+    pub stats: CollectStats,
+    /// Positives and background windows in the pool after it.
+    pub pool_positives: usize,
+    /// See `pool_positives`.
+    pub pool_backgrounds: usize,
+    /// Share of the sampler's random negatives on the pool that fall on an object no label
+    /// names (the sim knows), out of `unlabelled_draws`.
+    pub unlabelled_rate: f64,
+    /// Random negatives drawn for `unlabelled_rate`.
+    pub unlabelled_draws: usize,
+    /// Training steps of the stage.
+    pub steps: usize,
+}
+
+/// `curve.json`.
+#[derive(Debug, Clone, Serialize)]
+pub struct CurveReport {
+    /// The arguments.
+    pub args: serde_json::Value,
+    /// Machine.
+    pub machine: String,
+    /// Seconds in all.
+    pub seconds: f64,
+    /// Stages of the active loop.
+    pub stages: Vec<Stage>,
+    /// Every scored model.
+    pub points: Vec<Point>,
+}
+
+/// A uniform reservoir of at most `cap` items.
+struct Reservoir<T> {
+    items: Vec<T>,
+    seen: u64,
+    cap: usize,
+}
+
+impl<T> Reservoir<T> {
+    fn new(cap: usize) -> Self {
+        Reservoir {
+            items: Vec::new(),
+            seen: 0,
+            cap,
+        }
+    }
+
+    fn push(&mut self, x: T, rng: &mut impl Rng) {
+        self.seen += 1;
+        if self.items.len() < self.cap {
+            self.items.push(x);
+        } else {
+            let j = rng.random_range(0..self.seen);
+            if (j as usize) < self.cap {
+                self.items[j as usize] = x;
+            }
+        }
+    }
+}
+
+fn style(t: &str) -> anyhow::Result<ProgressStyle> {
+    ProgressStyle::with_template(t).context("progress bar template")
+}
+
+struct Evaluator {
+    test_dir: PathBuf,
+    test: CocoDataset,
+    val_dir: PathBuf,
+    val: CocoDataset,
+}
+
+impl Evaluator {
+    fn scores(&self, model: &Path) -> anyhow::Result<(SplitScore, SplitScore)> {
+        let engine = ProposalEngine::load(model, &RuntimeOptions { threads: 2 })
+            .with_context(|| format!("loading {}", model.display()))?;
+        let opts = ProposalOptions::default();
+        let bar = ProgressBar::hidden();
+        let t = commonfate_model::eval_cli::evaluate_dir(
+            &engine,
+            &self.test_dir,
+            &self.test,
+            &opts,
+            &bar,
+        )?;
+        let v = commonfate_model::eval_cli::evaluate_dir(
+            &engine,
+            &self.val_dir,
+            &self.val,
+            &opts,
+            &bar,
+        )?;
+        Ok((score(&t.report), score(&v.report)))
+    }
+}
+
+/// The share of random negatives drawn from `positives` that are near-positive for an
+/// object their label does not name, over `draws` draws.
+pub fn unlabelled_rate(
+    positives: &[Positive],
+    net: &NetConfig,
+    draws: usize,
+    seed: u64,
+) -> anyhow::Result<(f64, usize)> {
+    if positives.is_empty() || draws == 0 {
+        return Ok((0.0, 0));
+    }
+    let images: Vec<TrainImage> = positives.iter().map(|p| p.image.clone()).collect();
+    let data: Arc<dyn Dataset> = Arc::new(TrainSet::from_images("pool", images));
+    let mut sampler = Sampler::new(data, net, &SamplingConfig::default(), seed)?;
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let (mut hits, mut n) = (0usize, 0usize);
+    for _ in 0..draws * 4 {
+        if n >= draws {
+            break;
+        }
+        let i = rng.random_range(0..positives.len());
+        let Some(w) = sampler.random_negative(i) else {
+            continue;
+        };
+        n += 1;
+        if positives[i]
+            .unlabelled
+            .iter()
+            .any(|o: &Instance| sampler.near_positive(o, &w))
+        {
+            hits += 1;
+        }
+    }
+    Ok((hits as f64 / n.max(1) as f64, n))
+}
+
+fn stage_steps(args: &CurveArgs, new: u64) -> usize {
+    ((new as f64 * args.steps_per_interaction).ceil() as usize).max(args.min_steps)
+}
+
+#[allow(clippy::too_many_arguments)]
+fn train_from(
+    net: &NetConfig,
+    init: &Path,
+    data: Arc<dyn Dataset>,
+    out: &Path,
+    steps: usize,
+    loss: &str,
+    seed: u64,
+    background_fraction: f64,
+    bar: &ProgressBar,
+    what: &str,
+) -> anyhow::Result<f64> {
+    let cfg = TrainConfig {
+        steps,
+        loss: MaskLoss::from_name(loss)?,
+        seed,
+        warmup: 10,
+        sampling: SamplingConfig {
+            background_fraction,
+            ..SamplingConfig::default()
+        },
+        ..TrainConfig::default()
+    };
+    let opts = RunOptions {
+        init: Some(init.to_path_buf()),
+        force: true,
+    };
+    let r = commonfate_model::train::train(net, &cfg, data, out, &opts, &mut |e| {
+        bar.set_message(format!(
+            "{what}: step {}/{steps} loss {:.3}",
+            e.step, e.loss
+        ))
+    })?;
+    Ok(r.seconds)
+}
+
+fn copy_dir(from: &Path, to: &Path) -> anyhow::Result<()> {
+    std::fs::create_dir_all(to).with_context(|| format!("creating {}", to.display()))?;
+    for e in std::fs::read_dir(from).with_context(|| format!("reading {}", from.display()))? {
+        let e = e?;
+        if e.file_type()?.is_file() {
+            std::fs::copy(e.path(), to.join(e.file_name()))
+                .with_context(|| format!("copying {}", e.path().display()))?;
+        }
+    }
+    Ok(())
+}
+
+fn pool_set(positives: &[Positive], backgrounds: &[TrainImage]) -> Arc<dyn Dataset> {
+    let mut images: Vec<TrainImage> = positives.iter().map(|p| p.image.clone()).collect();
+    images.extend(backgrounds.iter().cloned());
+    Arc::new(TrainSet::from_images("interactions", images))
+}
+
+/// Runs the curve.
+pub fn run(args: CurveArgs) -> anyhow::Result<()> {
+    let started = Instant::now();
+    if args.budgets.is_empty()
+        || args.budgets.windows(2).any(|w| w[0] >= w[1])
+        || args.budgets[0] == 0
+    {
+        anyhow::bail!("--budgets must be positive and increasing, e.g. 250,1000,4000,16000");
+    }
+    if args.passive_budget != 0 && !args.budgets.contains(&args.passive_budget) {
+        anyhow::bail!(
+            "--passive-budget {} is not one of --budgets {:?}",
+            args.passive_budget,
+            args.budgets
+        );
+    }
+    if !(0.0..=1.0).contains(&args.background_fraction) {
+        anyhow::bail!("--background-fraction must be in [0, 1]");
+    }
+    if !(args.steps_per_interaction >= 0.0) || args.workers == 0 || args.max_images == 0 {
+        anyhow::bail!("--steps-per-interaction must be ≥ 0, --workers and --max-images positive");
+    }
+    MaskLoss::from_name(&args.loss).context("--loss")?;
+    let label = match &args.label_config {
+        Some(p) => {
+            commonfate_server::label::LabelConfig::from_file(p).map_err(|e| anyhow::anyhow!(e))?
+        }
+        None => Default::default(),
+    };
+    let net = NetConfig::preset(&args.preset)?;
+    crate::demo::prepare_out(&args.out, args.force)?;
+    let sets = args.out.join("sets");
+    let models = args.out.join("models");
+    std::fs::create_dir_all(&sets)?;
+    std::fs::create_dir_all(&models)?;
+
+    let last = *args.budgets.last().expect("budgets checked non-empty");
+    let strong_stages = if args.no_strong {
+        0
+    } else {
+        args.budgets.len()
+    };
+    let total = 3
+        + 2 * args.budgets.len() as u64
+        + strong_stages as u64
+        + (2 + u64::from(args.ablate_windows)) * args.loss_seeds.len() as u64
+        + u64::from(args.passive_budget != 0);
+    let bar = ProgressBar::new(total);
+    bar.set_style(style(
+        "curve {bar:30} {pos}/{len} [{elapsed_precise} ETA {eta}] {msg}",
+    )?);
+    bar.enable_steady_tick(Duration::from_millis(500));
+
+    // 1. Evaluation sets and the bottom-up baseline.
+    bar.set_message("rendering the test and validation splits");
+    let test_dir = sets.join("test");
+    let val_dir = sets.join("val");
+    write_dataset(
+        &DatasetSpec {
+            count: args.test_images,
+            ..DatasetSpec::preset(Preset::Test, 1)
+        },
+        &test_dir,
+        false,
+        2,
+        &|| {},
+    )?;
+    write_dataset(
+        &DatasetSpec {
+            count: args.val_images,
+            ..DatasetSpec::preset(Preset::Val, 1)
+        },
+        &val_dir,
+        false,
+        2,
+        &|| {},
+    )?;
+    let ev = Evaluator {
+        test: CocoDataset::load(&test_dir)?,
+        test_dir,
+        val: CocoDataset::load(&val_dir)?,
+        val_dir,
+    };
+    bar.inc(1);
+    let mut points = Vec::new();
+    let mut stages = Vec::new();
+    bar.set_message("bottom-up proposals on both splits");
+    let bu_test = crate::experiments::evaluate_bottom_up(&ev.test_dir, &ev.test)?;
+    let bu_val = crate::experiments::evaluate_bottom_up(&ev.val_dir, &ev.val)?;
+    points.push(Point {
+        chain: "bottom-up".into(),
+        budget: 0,
+        steps: 0,
+        seed: args.seed,
+        test: score(&bu_test),
+        val: score(&bu_val),
+        train_seconds: 0.0,
+    });
+    bar.inc(1);
+
+    // 2. Passive pretraining.
+    let v0 = models.join("v0-passive");
+    let t = Instant::now();
+    crate::demo::pretrain_passive(
+        &sets.join("passive-pretrain"),
+        &v0,
+        &net,
+        (args.passive, args.passive_steps),
+        MaskLoss::Ce,
+        args.seed,
+        &|n| bar.set_message(format!("recording passive pair {n}")),
+        &mut |step, loss| {
+            bar.set_message(format!(
+                "passive pretraining step {step}/{} loss {loss:.3}",
+                args.passive_steps
+            ))
+        },
+    )?;
+    let (test, val) = ev.scores(&v0)?;
+    points.push(Point {
+        chain: "active".into(),
+        budget: 0,
+        steps: 0,
+        seed: args.seed,
+        test: test.clone(),
+        val: val.clone(),
+        train_seconds: t.elapsed().as_secs_f64(),
+    });
+    if !args.no_strong {
+        points.push(Point {
+            chain: "strong".into(),
+            ..points.last().expect("just pushed").clone()
+        });
+    }
+    bar.inc(1);
+    let write = |stages: &[Stage], points: &[Point]| write_outputs(&args, started, stages, points);
+
+    // 3. The active loop, with the strong chain beside it.
+    let opts = CollectOptions {
+        label,
+        workers: args.workers,
+        windows: args.policy_windows,
+        scales: (!args.policy_scales.is_empty()).then(|| args.policy_scales.clone()),
+        ..CollectOptions::default()
+    };
+    let mut rng = ChaCha8Rng::seed_from_u64(args.seed ^ 0xc0ffee);
+    let mut positives: Reservoir<Positive> = Reservoir::new(args.max_images);
+    let mut backgrounds: Reservoir<TrainImage> = Reservoir::new(args.max_backgrounds);
+    let (mut prev, mut prev_strong) = (v0.clone(), v0.clone());
+    let (mut steps_so_far, mut prev_budget) = (0usize, 0u64);
+    let mut parent_of_last = v0.clone();
+    for (k, &budget) in args.budgets.iter().enumerate() {
+        let new = budget - prev_budget;
+        let acted_on = prev
+            .file_name()
+            .map_or(String::new(), |f| f.to_string_lossy().into_owned());
+        let c = collect(Some(&prev), new, args.seed * 100 + k as u64, &opts, &|n| {
+            if n % 50 == 0 {
+                bar.set_message(format!(
+                    "stage {}: interaction {}/{budget}",
+                    k + 1,
+                    prev_budget + n
+                ))
+            }
+        })?;
+        for p in c.positives {
+            positives.push(p, &mut rng);
+        }
+        for b in c.backgrounds {
+            backgrounds.push(b, &mut rng);
+        }
+        bar.inc(1);
+        let (rate, draws) = unlabelled_rate(&positives.items, &net, 2000, args.seed)?;
+        let dir = models.join(format!("v{}-{budget}", k + 1));
+        let (steps, secs) = if positives.items.is_empty() {
+            // Nothing to train on yet: the version carries over unchanged.
+            bar.println(format!(
+                "stage {}: no positive label in {budget} interactions; the model stays",
+                k + 1
+            ));
+            copy_dir(&prev, &dir)?;
+            (0, 0.0)
+        } else {
+            let steps = stage_steps(&args, new);
+            let secs = train_from(
+                &net,
+                &prev,
+                pool_set(&positives.items, &backgrounds.items),
+                &dir,
+                steps,
+                &args.loss,
+                args.seed,
+                args.background_fraction,
+                &bar,
+                &format!("stage {}: training on {budget} interactions", k + 1),
+            )?;
+            (steps, secs)
+        };
+        steps_so_far += steps;
+        bar.set_message(format!("stage {}: evaluating", k + 1));
+        let (test, val) = ev.scores(&dir)?;
+        points.push(Point {
+            chain: "active".into(),
+            budget,
+            steps: steps_so_far,
+            seed: args.seed,
+            test,
+            val,
+            train_seconds: secs,
+        });
+        stages.push(Stage {
+            budget,
+            acted_on,
+            stats: c.stats,
+            pool_positives: positives.items.len(),
+            pool_backgrounds: backgrounds.items.len(),
+            unlabelled_rate: rate,
+            unlabelled_draws: draws,
+            steps,
+        });
+        bar.inc(1);
+        if !args.no_strong {
+            let n = (budget as usize).min(args.max_images);
+            bar.set_message(format!("stage {}: rendering {n} labelled scenes", k + 1));
+            let dir_s = sets.join("strong");
+            write_dataset(
+                &DatasetSpec::new(Split::Train, Split::Train, n, args.seed * 100 + k as u64),
+                &dir_s,
+                false,
+                2,
+                &|| {},
+            )?;
+            let data: Arc<dyn Dataset> = Arc::new(TrainSet::from_coco(&dir_s)?);
+            let _ = std::fs::remove_dir_all(&dir_s);
+            let out = models.join(format!("strong-{budget}"));
+            let secs = train_from(
+                &net,
+                &prev_strong,
+                data,
+                &out,
+                steps,
+                "ce",
+                args.seed,
+                args.background_fraction,
+                &bar,
+                &format!("stage {}: strong supervision on {n} scenes", k + 1),
+            )?;
+            let (test, val) = ev.scores(&out)?;
+            points.push(Point {
+                chain: "strong".into(),
+                budget,
+                steps: steps_so_far,
+                seed: args.seed,
+                test,
+                val,
+                train_seconds: secs,
+            });
+            prev_strong = out;
+            bar.inc(1);
+        }
+        parent_of_last = prev.clone();
+        prev = dir;
+        prev_budget = budget;
+        write(&stages, &points)?;
+    }
+
+    // 4a. CE vs RSL at the largest budget: the last stage retrained from its parent.
+    let last_steps = stages
+        .last()
+        .map_or(args.min_steps, |s| s.steps.max(args.min_steps));
+    let seeds = if positives.items.is_empty() {
+        &[][..]
+    } else {
+        &args.loss_seeds[..]
+    };
+    let mut variants = vec![
+        ("ce", "ce", args.background_fraction),
+        ("rsl", "rsl", args.background_fraction),
+    ];
+    if args.ablate_windows {
+        variants.push(("rsl-no-windows", "rsl", 0.0));
+    }
+    for &seed in seeds {
+        for &(name, loss, fraction) in &variants {
+            let out = models.join(format!("loss-{name}-seed{seed}"));
+            let secs = train_from(
+                &net,
+                &parent_of_last,
+                pool_set(&positives.items, &backgrounds.items),
+                &out,
+                last_steps,
+                loss,
+                seed,
+                fraction,
+                &bar,
+                &format!("{name} seed {seed} at {last}"),
+            )?;
+            let (test, val) = ev.scores(&out)?;
+            points.push(Point {
+                chain: format!("loss-{name}"),
+                budget: last,
+                steps: steps_so_far,
+                seed,
+                test,
+                val,
+                train_seconds: secs,
+            });
+            let _ = std::fs::remove_dir_all(&out);
+            bar.inc(1);
+            write(&stages, &points)?;
+        }
+    }
+    drop(positives);
+    drop(backgrounds);
+
+    // 4b. Passive pairs at an equal budget, from the same start with the same steps.
+    if args.passive_budget != 0 {
+        let b = args.passive_budget;
+        let steps: usize = stages
+            .iter()
+            .take_while(|s| s.budget <= b)
+            .map(|s| s.steps)
+            .sum();
+        let pairs = (b as usize).min(args.max_images);
+        let dir = sets.join("passive-compare");
+        bar.set_message(format!("recording {pairs} passive pairs"));
+        commonfate_worker::sim::passive::record_passive(
+            &commonfate_worker::sim::passive::PassiveSpec {
+                count: pairs,
+                seed: args.seed + 500,
+                ..Default::default()
+            },
+            &dir,
+            &|_| {},
+        )?;
+        let data: Arc<dyn Dataset> = Arc::new(TrainSet::from_coco(&dir)?);
+        let _ = std::fs::remove_dir_all(&dir);
+        let out = models.join(format!("passive-pairs-{b}"));
+        let secs = train_from(
+            &net,
+            &v0,
+            data,
+            &out,
+            steps,
+            &args.loss,
+            args.seed,
+            args.background_fraction,
+            &bar,
+            &format!("passive pairs ({pairs})"),
+        )?;
+        let (test, val) = ev.scores(&out)?;
+        points.push(Point {
+            chain: "passive-pairs".into(),
+            budget: b,
+            steps,
+            seed: args.seed,
+            test,
+            val,
+            train_seconds: secs,
+        });
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    let report = write(&stages, &points)?;
+    eprintln!("{}", markdown(&report));
+    eprintln!(
+        "curve finished in {:.0} s: {}",
+        report.seconds,
+        args.out.join("curve.md").display()
+    );
+    Ok(())
+}
+
+fn mean_std(v: &[f64]) -> (f64, f64) {
+    let n = v.len() as f64;
+    let m = v.iter().sum::<f64>() / n.max(1.0);
+    let s = if v.len() > 1 {
+        (v.iter().map(|x| (x - m).powi(2)).sum::<f64>() / (n - 1.0)).sqrt()
+    } else {
+        0.0
+    };
+    (m, s)
+}
+
+/// The tables of `curve.md`.
+pub fn markdown(r: &CurveReport) -> String {
+    use std::fmt::Write;
+    let mut s = String::new();
+    let _ = writeln!(
+        s,
+        "# Learning curve ({:.0} s, {})\n\n| chain | budget | steps | test AP@0.3 | test AP@0.5 | test recall @ P≥0.5 | val AP@0.3 | val AP@0.5 |\n|---|---|---|---|---|---|---|---|",
+        r.seconds, r.machine
+    );
+    for p in r.points.iter().filter(|p| !p.chain.starts_with("loss-")) {
+        let _ = writeln!(
+            s,
+            "| {} | {} | {} | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} |",
+            p.chain,
+            p.budget,
+            p.steps,
+            p.test.ap30,
+            p.test.ap50,
+            p.test.recall_at_p50,
+            p.val.ap30,
+            p.val.ap50
+        );
+    }
+    let _ = writeln!(
+        s,
+        "\n## Collection per stage\n\n| budget | acted on | interactions/s | pick success (camera 0 positive) | sim carried | failed picks' windows (all / kept) | of them on an object (all / kept) | random negatives on an unlabelled object | pool positives / backgrounds | steps |\n|---|---|---|---|---|---|---|---|---|---|"
+    );
+    for st in &r.stages {
+        let bg: u64 = st.stats.cameras.iter().map(|c| c.backgrounds).sum();
+        let bad: u64 = st
+            .stats
+            .cameras
+            .iter()
+            .map(|c| c.backgrounds_on_object)
+            .sum();
+        let all: u64 = st.stats.cameras.iter().map(|c| c.candidates).sum();
+        let all_bad: u64 = st
+            .stats
+            .cameras
+            .iter()
+            .map(|c| c.candidates_on_object)
+            .sum();
+        let _ = writeln!(
+            s,
+            "| {} | {} | {:.1} | {:.1} % | {:.1} % | {all} / {bg} | {:.1} % / {:.1} % | {:.1} % ({} draws) | {} / {} | {} |",
+            st.budget,
+            st.acted_on,
+            st.stats.rate(),
+            100.0 * st.stats.pick_success(),
+            100.0 * st.stats.carried as f64 / st.stats.interactions.max(1) as f64,
+            100.0 * all_bad as f64 / all.max(1) as f64,
+            100.0 * bad as f64 / bg.max(1) as f64,
+            100.0 * st.unlabelled_rate,
+            st.unlabelled_draws,
+            st.pool_positives,
+            st.pool_backgrounds,
+            st.steps
+        );
+    }
+    let _ = writeln!(
+        s,
+        "\n## Labels per camera (all stages)\n\n| camera | pick positives | recall of carried objects | mean pick-mask IoU with the truth | place positives |\n|---|---|---|---|---|"
+    );
+    let mut cams: Vec<crate::collect::CameraStats> = Vec::new();
+    for st in &r.stages {
+        if cams.len() < st.stats.cameras.len() {
+            cams.resize(st.stats.cameras.len(), Default::default());
+        }
+        for (a, b) in cams.iter_mut().zip(&st.stats.cameras) {
+            a.carried += b.carried;
+            a.pick_positive += b.pick_positive;
+            a.pick_positive_carried += b.pick_positive_carried;
+            a.place_positive += b.place_positive;
+            a.pick_iou_sum += b.pick_iou_sum;
+            a.pick_iou_n += b.pick_iou_n;
+        }
+    }
+    for (i, c) in cams.iter().enumerate() {
+        let _ = writeln!(
+            s,
+            "| {i} | {} | {:.1} % | {:.3} | {} |",
+            c.pick_positive,
+            100.0 * c.pick_positive_carried as f64 / c.carried.max(1) as f64,
+            c.pick_iou_sum / c.pick_iou_n.max(1) as f64,
+            c.place_positive
+        );
+    }
+    let losses: Vec<&Point> = r
+        .points
+        .iter()
+        .filter(|p| p.chain.starts_with("loss-"))
+        .collect();
+    if !losses.is_empty() {
+        let _ = writeln!(
+            s,
+            "\n## CE vs RSL at the largest budget (the last stage retrained from its parent; mean ± sample std over seeds)\n\n| loss | seeds | test AP@0.3 | test AP@0.5 |\n|---|---|---|---|"
+        );
+        for chain in ["loss-ce", "loss-rsl", "loss-rsl-no-windows"] {
+            let v: Vec<&&Point> = losses.iter().filter(|p| p.chain == chain).collect();
+            let a30: Vec<f64> = v.iter().map(|p| p.test.ap30).collect();
+            let a50: Vec<f64> = v.iter().map(|p| p.test.ap50).collect();
+            if v.is_empty() {
+                continue;
+            }
+            let ((m30, s30), (m50, s50)) = (mean_std(&a30), mean_std(&a50));
+            let _ = writeln!(
+                s,
+                "| {} | {} | {m30:.3} ± {s30:.3} | {m50:.3} ± {s50:.3} |",
+                &chain[5..],
+                v.len()
+            );
+        }
+    }
+    s
+}
+
+fn write_outputs(
+    args: &CurveArgs,
+    started: Instant,
+    stages: &[Stage],
+    points: &[Point],
+) -> anyhow::Result<CurveReport> {
+    let report = CurveReport {
+        args: serde_json::json!({
+            "budgets": args.budgets, "seed": args.seed, "loss": args.loss,
+            "steps_per_interaction": args.steps_per_interaction, "min_steps": args.min_steps,
+            "max_images": args.max_images, "max_backgrounds": args.max_backgrounds,
+            "background_fraction": args.background_fraction, "workers": args.workers,
+            "policy_scales": args.policy_scales, "policy_windows": args.policy_windows, "passive": args.passive,
+            "passive_steps": args.passive_steps, "test_images": args.test_images,
+            "val_images": args.val_images, "strong": !args.no_strong,
+            "loss_seeds": args.loss_seeds, "ablate_windows": args.ablate_windows, "passive_budget": args.passive_budget,
+            "preset": args.preset, "label_config": args.label_config,
+        }),
+        machine: crate::demo::machine(),
+        seconds: started.elapsed().as_secs_f64(),
+        stages: stages.to_vec(),
+        points: points.to_vec(),
+    };
+    std::fs::write(
+        args.out.join("curve.json"),
+        serde_json::to_vec_pretty(&report)?,
+    )?;
+    std::fs::write(args.out.join("curve.md"), markdown(&report))?;
+    // AP vs log10(interactions); the pretrained start is drawn at log10(budget 1) = 0.
+    let x = |b: u64| (b.max(1) as f64).log10();
+    let x_max = x(*args.budgets.last().unwrap_or(&1)) + 0.2;
+    for (name, pick) in [
+        ("ap30", (|s: &SplitScore| s.ap30) as fn(&SplitScore) -> f64),
+        ("ap50", |s: &SplitScore| s.ap50),
+    ] {
+        let series_of = |chain: &str| -> Vec<(f64, f64)> {
+            points
+                .iter()
+                .filter(|p| p.chain == chain)
+                .map(|p| (x(p.budget), pick(&p.test)))
+                .collect()
+        };
+        let bottom = points
+            .iter()
+            .find(|p| p.chain == "bottom-up")
+            .map(|p| pick(&p.test))
+            .unwrap_or(0.0);
+        let series = vec![
+            (
+                "self-supervised (active)",
+                plotters::style::RGBColor(230, 25, 75),
+                series_of("active"),
+            ),
+            (
+                "strong supervision",
+                plotters::style::RGBColor(0, 130, 200),
+                series_of("strong"),
+            ),
+            (
+                "bottom-up",
+                plotters::style::RGBColor(60, 60, 60),
+                vec![(0.0, bottom), (x_max, bottom)],
+            ),
+        ];
+        crate::report::line_plot(
+            &args.out.join(format!("curve-{name}.png")),
+            &format!("test {} vs interactions", name.replace("ap", "AP@0.")),
+            "log10 interactions",
+            name,
+            x_max,
+            &series,
+        )?;
+    }
+    Ok(report)
+}
