@@ -355,7 +355,11 @@ pub fn run(args: CurveArgs) -> anyhow::Result<()> {
     if !(0.0..=1.0).contains(&args.background_fraction) {
         anyhow::bail!("--background-fraction must be in [0, 1]");
     }
-    if !(args.steps_per_interaction >= 0.0) || args.workers == 0 || args.max_images == 0 {
+    if !args.steps_per_interaction.is_finite()
+        || args.steps_per_interaction < 0.0
+        || args.workers == 0
+        || args.max_images == 0
+    {
         anyhow::bail!("--steps-per-interaction must be ≥ 0, --workers and --max-images positive");
     }
     MaskLoss::from_name(&args.loss).context("--loss")?;

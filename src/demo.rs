@@ -33,7 +33,7 @@ use crate::report;
 #[derive(Debug, Clone, Args)]
 pub struct DemoArgs {
     /// Interactions in all, shared by the workers.
-    #[arg(long, default_value_t = 300)]
+    #[arg(long, default_value_t = 1600)]
     pub interactions: u64,
     /// Simulated robots working at once.
     #[arg(long, default_value_t = 2)]
@@ -51,10 +51,11 @@ pub struct DemoArgs {
     #[arg(long, default_value_t = 300)]
     pub passive_steps: usize,
     /// Retrain every this many new interactions.
-    #[arg(long, default_value_t = 100)]
+    #[arg(long, default_value_t = 400)]
     pub update_interval: u64,
-    /// Training steps of each retraining.
-    #[arg(long, default_value_t = 200)]
+    /// Training steps of each retraining (each continues from the active version, so the
+    /// steps grow with the data).
+    #[arg(long, default_value_t = 400)]
     pub train_steps: usize,
     /// Mask loss of the retraining on interaction labels: rsl (robust set loss) or ce.
     #[arg(long, default_value = "rsl")]
@@ -76,10 +77,14 @@ pub struct DemoArgs {
     /// Seed of the world, the robots and training.
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
-    /// Keep the robots working while the server retrains (as on a real deployment) instead
-    /// of pausing them after every --update-interval interactions. On 2 cores the sim robots
-    /// then finish long before the first retraining does.
+    /// Pause the robots after every --update-interval interactions until the server has
+    /// retrained and the new version is evaluated (the paper's Algorithm 1, strictly in
+    /// rounds). By default they keep working while the server retrains, as on a real
+    /// deployment.
     #[arg(long)]
+    pub pause: bool,
+    /// The default since `--pause` exists; accepted for old scripts.
+    #[arg(long, hide = true, conflicts_with = "pause")]
     pub no_pause: bool,
 }
 
@@ -403,8 +408,8 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
 
     // 4. The robots, in rounds: each round is `--update-interval` interactions; then the
     // robots wait while the server retrains on them and the new version is evaluated
-    // (the paper's Algorithm 1). With --no-pause they never wait.
-    let round = if args.no_pause || args.update_interval == 0 {
+    // (the paper's Algorithm 1) when --pause is given; by default they never wait.
+    let round = if !args.pause || args.update_interval == 0 {
         args.interactions
     } else {
         args.update_interval
@@ -581,7 +586,7 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
             "passive": args.passive, "passive_steps": args.passive_steps,
             "update_interval": args.update_interval, "train_steps": args.train_steps,
             "loss": args.loss, "passive_loss": args.passive_loss, "preset": args.preset, "test_images": args.test_images,
-            "val_images": args.val_images, "seed": args.seed, "no_pause": args.no_pause,
+            "val_images": args.val_images, "seed": args.seed, "pause": args.pause,
         }),
         seconds: started.elapsed().as_secs_f64(),
         interactions: n,

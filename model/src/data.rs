@@ -1303,10 +1303,7 @@ mod tests {
         assert!(s.background_negative().is_none());
         let b = s.batch(BatchKind::Mask, 4);
         assert!(b.labels.iter().all(|&l| l == 1.0));
-        assert!(
-            b.masks.iter().any(|&m| m == 1),
-            "the object is still a mask target"
-        );
+        assert!(b.masks.contains(&1), "the object is still a mask target");
         // A background crop elsewhere is used, and its negatives keep clear of objects.
         let far = TrainImage::background(
             "failed-pick",

@@ -154,9 +154,9 @@ pub(crate) fn masks_from_ids(scene: &Scene, ids: &[u32]) -> Vec<(u32, Mask)> {
 /// a sequence of captures under one light computes it once.
 fn light_factor(cam: usize, light: &super::scene::Light) -> Arc<Vec<f32>> {
     type Key = [u64; 5];
+    type Cached = Option<(Key, Arc<Vec<f32>>)>;
     thread_local! {
-        static LAST: std::cell::RefCell<Vec<Option<(Key, Arc<Vec<f32>>)>>> =
-            const { std::cell::RefCell::new(Vec::new()) };
+        static LAST: std::cell::RefCell<Vec<Cached>> = const { std::cell::RefCell::new(Vec::new()) };
     }
     let key: Key = [
         light.gain.to_bits(),
