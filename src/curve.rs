@@ -73,7 +73,7 @@ pub struct CurveArgs {
     #[arg(long, default_value_t = 8000)]
     pub max_backgrounds: usize,
     /// Share of the score head's negatives drawn from background windows (0 = none).
-    #[arg(long, default_value_t = 0.5)]
+    #[arg(long, default_value_t = 0.2)]
     pub background_fraction: f64,
     /// Collector threads (one sim robot and one single-threaded engine each).
     #[arg(long, default_value_t = 2)]

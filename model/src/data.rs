@@ -377,8 +377,10 @@ pub struct SamplingConfig {
     pub background_fraction: f64,
 }
 
+/// 0.2: on the sim a third of the windows lie on a real object (a missed grasp looks like
+/// background), and at 0.5 they cost AP; at 0.2 they are on par with none (docs/results.md).
 fn default_background_fraction() -> f64 {
-    0.5
+    0.2
 }
 
 /// The augmentation of one crop (see the module notes), applied identically to its mask.

@@ -133,7 +133,7 @@ pub struct TrainArgs {
     /// Share of the score head's negatives drawn from the data's background windows (the
     /// `negative_windows` of failed picks in the COCO images, as `export --background-windows`
     /// writes them), when it has any; 0 ignores them.
-    #[arg(long, default_value_t = 0.5, value_parser = parse_fraction)]
+    #[arg(long, default_value_t = 0.2, value_parser = parse_fraction)]
     pub background_fraction: f64,
     /// Time budget in minutes: stop when it is spent even if --steps are not done; the
     /// learning-rate steps then fall at 60 % and 85 % of the budget (or of --steps, whichever
