@@ -27,6 +27,7 @@ use commonfate_proto::mask::Mask;
 use commonfate_proto::wire::{CameraMeta, InteractionMeta};
 use commonfate_server::label::negatives::{background_windows, view_scales};
 use commonfate_server::label::{ExampleKind, LabelConfig, Outcome, Reason, label_camera};
+use commonfate_worker::daemon::clamp_px;
 use commonfate_worker::policy::{self, PickSource, PolicyConfig};
 use commonfate_worker::robot::{Robot, SimRobot};
 use commonfate_worker::sim::WorldConfig;
@@ -97,6 +98,22 @@ pub struct CameraStats {
     pub candidates_on_object: u64,
 }
 
+impl CameraStats {
+    /// Adds `o`'s counts to these.
+    pub fn add(&mut self, o: &CameraStats) {
+        self.carried += o.carried;
+        self.pick_positive += o.pick_positive;
+        self.pick_positive_carried += o.pick_positive_carried;
+        self.place_positive += o.place_positive;
+        self.pick_iou_sum += o.pick_iou_sum;
+        self.pick_iou_n += o.pick_iou_n;
+        self.backgrounds += o.backgrounds;
+        self.backgrounds_on_object += o.backgrounds_on_object;
+        self.candidates += o.candidates;
+        self.candidates_on_object += o.candidates_on_object;
+    }
+}
+
 /// A collection's statistics.
 #[derive(Debug, Clone, Default, Serialize)]
 pub struct CollectStats {
@@ -149,16 +166,7 @@ impl CollectStats {
             self.cameras.resize(o.cameras.len(), CameraStats::default());
         }
         for (a, b) in self.cameras.iter_mut().zip(&o.cameras) {
-            a.carried += b.carried;
-            a.pick_positive += b.pick_positive;
-            a.pick_positive_carried += b.pick_positive_carried;
-            a.place_positive += b.place_positive;
-            a.pick_iou_sum += b.pick_iou_sum;
-            a.pick_iou_n += b.pick_iou_n;
-            a.backgrounds += b.backgrounds;
-            a.backgrounds_on_object += b.backgrounds_on_object;
-            a.candidates += b.candidates;
-            a.candidates_on_object += b.candidates_on_object;
+            a.add(b);
         }
     }
 }
@@ -233,11 +241,6 @@ pub fn collect(
     }
     out.stats.seconds = started.elapsed().as_secs_f64();
     Ok(out)
-}
-
-fn clamp_px(p: [f64; 2], w: u32, h: u32) -> [f64; 2] {
-    let hi = |n: u32| (f64::from(n) - 1e-3).max(0.0);
-    [p[0].clamp(0.0, hi(w)), p[1].clamp(0.0, hi(h))]
 }
 
 fn iou(a: &Mask, b: &Mask) -> f64 {

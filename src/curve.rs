@@ -28,19 +28,17 @@ use clap::Args;
 use commonfate_model::config::NetConfig;
 use commonfate_model::data::{Dataset, Instance, Sampler, SamplingConfig, TrainImage, TrainSet};
 use commonfate_model::loss::MaskLoss;
-use commonfate_model::proposals::{ProposalEngine, ProposalOptions};
-use commonfate_model::runtime::RuntimeOptions;
 use commonfate_model::train::{RunOptions, TrainConfig};
-use commonfate_proto::coco::CocoDataset;
 use commonfate_worker::sim::Split;
-use commonfate_worker::sim::dataset::{DatasetSpec, Preset, write_dataset};
+use commonfate_worker::sim::dataset::{DatasetSpec, write_dataset};
 use indicatif::{ProgressBar, ProgressStyle};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 
 use crate::collect::{CollectOptions, CollectStats, Positive, collect};
-use crate::demo::{SplitScore, score};
+use crate::demo::{Evaluator, SplitScore, score};
+use crate::experiments::mean_std;
 
 /// The learning curve and its comparisons (see the module documentation).
 #[derive(Debug, Clone, Args)]
@@ -210,37 +208,6 @@ fn style(t: &str) -> anyhow::Result<ProgressStyle> {
     ProgressStyle::with_template(t).context("progress bar template")
 }
 
-struct Evaluator {
-    test_dir: PathBuf,
-    test: CocoDataset,
-    val_dir: PathBuf,
-    val: CocoDataset,
-}
-
-impl Evaluator {
-    fn scores(&self, model: &Path) -> anyhow::Result<(SplitScore, SplitScore)> {
-        let engine = ProposalEngine::load(model, &RuntimeOptions { threads: 2 })
-            .with_context(|| format!("loading {}", model.display()))?;
-        let opts = ProposalOptions::default();
-        let bar = ProgressBar::hidden();
-        let t = commonfate_model::eval_cli::evaluate_dir(
-            &engine,
-            &self.test_dir,
-            &self.test,
-            &opts,
-            &bar,
-        )?;
-        let v = commonfate_model::eval_cli::evaluate_dir(
-            &engine,
-            &self.val_dir,
-            &self.val,
-            &opts,
-            &bar,
-        )?;
-        Ok((score(&t.report), score(&v.report)))
-    }
-}
-
 /// The share of random negatives drawn from `positives` that are near-positive for an
 /// object their label does not name, over `draws` draws.
 pub fn unlabelled_rate(
@@ -275,6 +242,11 @@ pub fn unlabelled_rate(
         }
     }
     Ok((hits as f64 / n.max(1) as f64, n))
+}
+
+fn scores(ev: &Evaluator, model: &Path) -> anyhow::Result<(SplitScore, SplitScore)> {
+    let e = ev.evaluate(model)?;
+    Ok((e.test, e.val))
 }
 
 fn stage_steps(args: &CurveArgs, new: u64) -> usize {
@@ -395,34 +367,7 @@ pub fn run(args: CurveArgs) -> anyhow::Result<()> {
 
     // 1. Evaluation sets and the bottom-up baseline.
     bar.set_message("rendering the test and validation splits");
-    let test_dir = sets.join("test");
-    let val_dir = sets.join("val");
-    write_dataset(
-        &DatasetSpec {
-            count: args.test_images,
-            ..DatasetSpec::preset(Preset::Test, 1)
-        },
-        &test_dir,
-        false,
-        2,
-        &|| {},
-    )?;
-    write_dataset(
-        &DatasetSpec {
-            count: args.val_images,
-            ..DatasetSpec::preset(Preset::Val, 1)
-        },
-        &val_dir,
-        false,
-        2,
-        &|| {},
-    )?;
-    let ev = Evaluator {
-        test: CocoDataset::load(&test_dir)?,
-        test_dir,
-        val: CocoDataset::load(&val_dir)?,
-        val_dir,
-    };
+    let ev = Evaluator::prepare(&sets, args.test_images, args.val_images, 1)?;
     bar.inc(1);
     let mut points = Vec::new();
     let mut stages = Vec::new();
@@ -458,7 +403,7 @@ pub fn run(args: CurveArgs) -> anyhow::Result<()> {
             ))
         },
     )?;
-    let (test, val) = ev.scores(&v0)?;
+    let (test, val) = scores(&ev, &v0)?;
     points.push(Point {
         chain: "active".into(),
         budget: 0,
@@ -540,7 +485,7 @@ pub fn run(args: CurveArgs) -> anyhow::Result<()> {
         };
         steps_so_far += steps;
         bar.set_message(format!("stage {}: evaluating", k + 1));
-        let (test, val) = ev.scores(&dir)?;
+        let (test, val) = scores(&ev, &dir)?;
         points.push(Point {
             chain: "active".into(),
             budget,
@@ -587,7 +532,7 @@ pub fn run(args: CurveArgs) -> anyhow::Result<()> {
                 &bar,
                 &format!("stage {}: strong supervision on {n} scenes", k + 1),
             )?;
-            let (test, val) = ev.scores(&out)?;
+            let (test, val) = scores(&ev, &out)?;
             points.push(Point {
                 chain: "strong".into(),
                 budget,
@@ -637,7 +582,7 @@ pub fn run(args: CurveArgs) -> anyhow::Result<()> {
                 &bar,
                 &format!("{name} seed {seed} at {last}"),
             )?;
-            let (test, val) = ev.scores(&out)?;
+            let (test, val) = scores(&ev, &out)?;
             points.push(Point {
                 chain: format!("loss-{name}"),
                 budget: last,
@@ -690,7 +635,7 @@ pub fn run(args: CurveArgs) -> anyhow::Result<()> {
             &bar,
             &format!("passive pairs ({pairs})"),
         )?;
-        let (test, val) = ev.scores(&out)?;
+        let (test, val) = scores(&ev, &out)?;
         points.push(Point {
             chain: "passive-pairs".into(),
             budget: b,
@@ -711,17 +656,6 @@ pub fn run(args: CurveArgs) -> anyhow::Result<()> {
         args.out.join("curve.md").display()
     );
     Ok(())
-}
-
-fn mean_std(v: &[f64]) -> (f64, f64) {
-    let n = v.len() as f64;
-    let m = v.iter().sum::<f64>() / n.max(1.0);
-    let s = if v.len() > 1 {
-        (v.iter().map(|x| (x - m).powi(2)).sum::<f64>() / (n - 1.0)).sqrt()
-    } else {
-        0.0
-    };
-    (m, s)
 }
 
 /// The tables of `curve.md`.
@@ -793,12 +727,7 @@ pub fn markdown(r: &CurveReport) -> String {
             cams.resize(st.stats.cameras.len(), Default::default());
         }
         for (a, b) in cams.iter_mut().zip(&st.stats.cameras) {
-            a.carried += b.carried;
-            a.pick_positive += b.pick_positive;
-            a.pick_positive_carried += b.pick_positive_carried;
-            a.place_positive += b.place_positive;
-            a.pick_iou_sum += b.pick_iou_sum;
-            a.pick_iou_n += b.pick_iou_n;
+            a.add(b);
         }
     }
     for (i, c) in cams.iter().enumerate() {

@@ -162,11 +162,12 @@ pub struct DemoReport {
     pub machine: String,
 }
 
-struct Evaluator {
-    test_dir: PathBuf,
-    test: CocoDataset,
-    val_dir: PathBuf,
-    val: CocoDataset,
+/// The sim test and validation splits a run evaluates every model on.
+pub(crate) struct Evaluator {
+    pub(crate) test_dir: PathBuf,
+    pub(crate) test: CocoDataset,
+    pub(crate) val_dir: PathBuf,
+    pub(crate) val: CocoDataset,
 }
 
 /// What evaluating one model gives: scores and the test detections and report (for plots).
@@ -198,7 +199,36 @@ pub fn score(r: &EvalReport) -> SplitScore {
 }
 
 impl Evaluator {
-    fn evaluate(&self, model_dir: &Path) -> anyhow::Result<Evaluated> {
+    /// Renders `count` test-split and validation-split images of `seed` into
+    /// `sets/test` and `sets/val`.
+    pub(crate) fn prepare(
+        sets: &Path,
+        test_images: usize,
+        val_images: usize,
+        seed: u64,
+    ) -> anyhow::Result<Evaluator> {
+        let test_dir = sets.join("test");
+        let val_dir = sets.join("val");
+        for (preset, count, dir) in [
+            (Preset::Test, test_images, &test_dir),
+            (Preset::Val, val_images, &val_dir),
+        ] {
+            let spec = DatasetSpec {
+                count,
+                ..DatasetSpec::preset(preset, seed)
+            };
+            write_dataset(&spec, dir, false, 2, &|| {})?;
+        }
+        Ok(Evaluator {
+            test: CocoDataset::load(&test_dir)?,
+            test_dir,
+            val: CocoDataset::load(&val_dir)?,
+            val_dir,
+        })
+    }
+
+    /// Scores `model_dir` on both splits.
+    pub(crate) fn evaluate(&self, model_dir: &Path) -> anyhow::Result<Evaluated> {
         let engine = ProposalEngine::load(model_dir, &RuntimeOptions { threads: 2 })
             .with_context(|| format!("loading {}", model_dir.display()))?;
         let bar = ProgressBar::hidden();
@@ -326,24 +356,7 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
 
     // 1. Evaluation sets: never-seen objects and backgrounds.
     status.set_message("rendering the sim validation and test splits");
-    let test_dir = sets.join("test");
-    let val_dir = sets.join("val");
-    let test_spec = DatasetSpec {
-        count: args.test_images,
-        ..DatasetSpec::preset(Preset::Test, args.seed)
-    };
-    let val_spec = DatasetSpec {
-        count: args.val_images,
-        ..DatasetSpec::preset(Preset::Val, args.seed)
-    };
-    write_dataset(&test_spec, &test_dir, false, 2, &|| {})?;
-    write_dataset(&val_spec, &val_dir, false, 2, &|| {})?;
-    let evaluator = Evaluator {
-        test: CocoDataset::load(&test_dir)?,
-        test_dir,
-        val: CocoDataset::load(&val_dir)?,
-        val_dir,
-    };
+    let evaluator = Evaluator::prepare(&sets, args.test_images, args.val_images, args.seed)?;
     status.set_message("bottom-up proposals on the test and validation images");
     let bottom_up = BottomUpScore {
         test: score(&crate::experiments::evaluate_bottom_up(

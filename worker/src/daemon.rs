@@ -208,7 +208,7 @@ fn content_type(frame: &Frame) -> &'static str {
 }
 
 /// `p` moved into a `w` x `h` image (the server refuses pixels outside the image).
-fn clamp_px(p: [f64; 2], w: u32, h: u32) -> [f64; 2] {
+pub fn clamp_px(p: [f64; 2], w: u32, h: u32) -> [f64; 2] {
     let hi = |n: u32| (f64::from(n) - 1e-3).max(0.0);
     [p[0].clamp(0.0, hi(w)), p[1].clamp(0.0, hi(h))]
 }
