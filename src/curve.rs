@@ -29,8 +29,8 @@ use commonfate_model::config::NetConfig;
 use commonfate_model::data::{Dataset, Instance, Sampler, SamplingConfig, TrainImage, TrainSet};
 use commonfate_model::loss::MaskLoss;
 use commonfate_model::train::{RunOptions, TrainConfig};
-use commonfate_worker::sim::Split;
 use commonfate_worker::sim::dataset::{DatasetSpec, write_dataset};
+use commonfate_worker::sim::{Split, WorldConfig};
 use indicatif::{ProgressBar, ProgressStyle};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -84,6 +84,9 @@ pub struct CurveArgs {
     /// hypotheses, not the 150 of an evaluation).
     #[arg(long, default_value_t = 40)]
     pub policy_windows: usize,
+    /// Each robot's arena changes its background every this many interactions (0 = never).
+    #[arg(long, default_value_t = WorldConfig::default().background_interval)]
+    pub background_interval: u32,
     /// Passive pretraining pairs (the first version).
     #[arg(long, default_value_t = 200)]
     pub passive: usize,
@@ -428,6 +431,10 @@ pub fn run(args: CurveArgs) -> anyhow::Result<()> {
         workers: args.workers,
         windows: args.policy_windows,
         scales: (!args.policy_scales.is_empty()).then(|| args.policy_scales.clone()),
+        world: WorldConfig {
+            background_interval: args.background_interval,
+            ..WorldConfig::default()
+        },
         ..CollectOptions::default()
     };
     let mut rng = ChaCha8Rng::seed_from_u64(args.seed ^ 0xc0ffee);
@@ -781,7 +788,7 @@ fn write_outputs(
             "steps_per_interaction": args.steps_per_interaction, "min_steps": args.min_steps,
             "max_images": args.max_images, "max_backgrounds": args.max_backgrounds,
             "background_fraction": args.background_fraction, "workers": args.workers,
-            "policy_scales": args.policy_scales, "policy_windows": args.policy_windows, "passive": args.passive,
+            "policy_scales": args.policy_scales, "policy_windows": args.policy_windows, "background_interval": args.background_interval, "passive": args.passive,
             "passive_steps": args.passive_steps, "test_images": args.test_images,
             "val_images": args.val_images, "strong": !args.no_strong,
             "loss_seeds": args.loss_seeds, "ablate_windows": args.ablate_windows, "passive_budget": args.passive_budget,

@@ -15,6 +15,7 @@ use commonfate_model::eval::EvalReport;
 use commonfate_model::proposals::{ProposalEngine, ProposalOptions};
 use commonfate_model::runtime::RuntimeOptions;
 use commonfate_proto::coco::{CocoDataset, CocoResult};
+use commonfate_proto::wire::SegmentQuery;
 use commonfate_server::config::ServerConfig;
 use commonfate_server::startup::Application;
 use commonfate_worker::client::{Client, ClientConfig};
@@ -33,7 +34,7 @@ use crate::report;
 #[derive(Debug, Clone, Args)]
 pub struct DemoArgs {
     /// Interactions in all, shared by the workers.
-    #[arg(long, default_value_t = 1600)]
+    #[arg(long, default_value_t = 2400)]
     pub interactions: u64,
     /// Simulated robots working at once.
     #[arg(long, default_value_t = 2)]
@@ -83,6 +84,18 @@ pub struct DemoArgs {
     /// deployment.
     #[arg(long)]
     pub pause: bool,
+    /// Scales the robots' `POST /segment` scans (comma separated; `--policy-scales` alone:
+    /// the model's own). One scale near the typical object size leaves more of the CPU to
+    /// training; the evaluation always scans the model's scales.
+    #[arg(long, value_delimiter = ',', num_args = 0.., default_value = "1.19")]
+    pub policy_scales: Vec<f64>,
+    /// Windows the robots' `POST /segment` sends to the mask head (the policy chooses among
+    /// 10 hypotheses, not the 150 of an evaluation).
+    #[arg(long, default_value_t = 40)]
+    pub policy_windows: u32,
+    /// Each robot's arena changes its background every this many interactions (0 = never).
+    #[arg(long, default_value_t = WorldConfig::default().background_interval)]
+    pub background_interval: u32,
     /// The default since `--pause` exists; accepted for old scripts.
     #[arg(long, hide = true, conflicts_with = "pause")]
     pub no_pause: bool,
@@ -427,21 +440,43 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
     } else {
         args.update_interval
     };
+    let segment_query = SegmentQuery {
+        windows: Some(args.policy_windows),
+        scales: (!args.policy_scales.is_empty()).then(|| {
+            args.policy_scales
+                .iter()
+                .map(f64::to_string)
+                .collect::<Vec<_>>()
+                .join(",")
+        }),
+        ..SegmentQuery::default()
+    };
+    segment_query
+        .validate()
+        .map_err(|e| anyhow::anyhow!("--policy-scales/--policy-windows: {e}"))?;
+    let world = WorldConfig {
+        background_interval: args.background_interval,
+        ..WorldConfig::default()
+    };
     let (done_tx, done_rx) = std::sync::mpsc::channel::<anyhow::Result<()>>();
     let mut quotas = Vec::new();
     let mut workers = Vec::new();
     for k in 0..args.workers {
         let (quota_tx, quota_rx) = std::sync::mpsc::channel::<u64>();
         quotas.push(quota_tx);
-        let (url, spool_dir, done) = (
+        let (url, spool_dir, done, segment_query, world) = (
             url.clone(),
             args.out.join(format!("spool-{k}")),
             done_tx.clone(),
+            segment_query.clone(),
+            world.clone(),
         );
         let seed = args.seed * 1000 + k as u64;
         workers.push(std::thread::spawn(move || -> anyhow::Result<()> {
-            let robot = SimRobot::new(format!("sim-{k}"), WorldConfig::default(), seed, 4)?;
-            let client = Client::new(ClientConfig::new(url, None));
+            let robot = SimRobot::new(format!("sim-{k}"), world, seed, 4)?;
+            let mut cc = ClientConfig::new(url, None);
+            cc.segment = segment_query;
+            let client = Client::new(cc);
             let spool = Spool::open(&spool_dir)?;
             let config = DaemonConfig {
                 interactions: Some(0),
@@ -597,6 +632,8 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
         args: serde_json::json!({
             "interactions": args.interactions, "workers": args.workers,
             "passive": args.passive, "passive_steps": args.passive_steps,
+            "policy_scales": args.policy_scales, "policy_windows": args.policy_windows,
+            "background_interval": args.background_interval,
             "update_interval": args.update_interval, "train_steps": args.train_steps,
             "loss": args.loss, "passive_loss": args.passive_loss, "preset": args.preset, "test_images": args.test_images,
             "val_images": args.val_images, "seed": args.seed, "pause": args.pause,

@@ -416,6 +416,23 @@ impl ProposalEngine {
         Ok(Self::new(ModelRuntime::load(dir, options)?))
     }
 
+    /// The trunk's work for one request: the pixels of every padded, resized input it scans
+    /// (one per scale of `options`, or of the model), summed. A request's time grows with it
+    /// (the mask head's share is bounded by `options.windows`), so servers bound it before
+    /// computing.
+    pub fn scan_pixels(&self, width: u32, height: u32, options: &ProposalOptions) -> u64 {
+        let g = self.runtime.geometry();
+        let scales = options.scales.as_ref().unwrap_or(&g.scales);
+        scales
+            .iter()
+            .map(|&s| {
+                let (h, w) =
+                    trunk_input_size(width as usize, height as usize, s, g.window, g.stride);
+                (h as u64).saturating_mul(w as u64)
+            })
+            .fold(0u64, u64::saturating_add)
+    }
+
     /// The runtime underneath.
     pub fn runtime(&self) -> &ModelRuntime {
         &self.runtime

@@ -21,6 +21,11 @@ pub const DEFAULT_MAX_HYPOTHESES: u32 = 10;
 pub const MAX_HYPOTHESES_LIMIT: u32 = 100;
 /// Longest accepted idempotency key, robot id, tag key or tag value.
 pub const MAX_ID_LEN: usize = 128;
+/// Most tags one interaction may carry (each key and value at most [`MAX_ID_LEN`] bytes).
+pub const MAX_TAGS: usize = 64;
+/// Latest timestamp accepted, unix ms: 9999-12-31T23:59:59.999Z (the store keeps signed
+/// 64-bit milliseconds and its filters compare them).
+pub const MAX_TIMESTAMP_MS: u64 = 253_402_300_799_999;
 
 /// A request that is well-formed JSON but semantically invalid (HTTP 422).
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
@@ -76,7 +81,28 @@ pub struct SegmentQuery {
     /// Also return each hypothesis's feature vector ([`Hypothesis::embedding`]).
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub embed: bool,
+    /// Top-scoring windows (over all scales) sent through the mask head, in
+    /// 1..=[`MAX_SEGMENT_WINDOWS`]; `None` = server default (150). The mask head is most of
+    /// a request's cost, and a robot choosing among 10 hypotheses needs far fewer.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub windows: Option<u32>,
+    /// Scales to scan instead of the model's, comma separated (`"1.19,0.84"`): at most
+    /// [`MAX_SEGMENT_SCALES`], each in [[`MIN_SEGMENT_SCALE`], [`MAX_SEGMENT_SCALE`]];
+    /// `None` = the model's configured scales. Fewer scales are faster; objects far from the
+    /// window's size at every chosen scale are missed.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub scales: Option<String>,
 }
+
+/// Most windows a `POST /segment` may send through the mask head.
+pub const MAX_SEGMENT_WINDOWS: u32 = 500;
+/// Most scales a `POST /segment` may ask for.
+pub const MAX_SEGMENT_SCALES: usize = 8;
+/// Smallest scale a `POST /segment` may ask for.
+pub const MIN_SEGMENT_SCALE: f64 = 0.125;
+/// Largest scale a `POST /segment` may ask for (the image is resized by it, so its cost grows
+/// with its square).
+pub const MAX_SEGMENT_SCALE: f64 = 2.0;
 
 fn default_max() -> u32 {
     DEFAULT_MAX_HYPOTHESES
@@ -89,6 +115,8 @@ impl Default for SegmentQuery {
             min_score: None,
             nms_iou: None,
             embed: false,
+            windows: None,
+            scales: None,
         }
     }
 }
@@ -112,7 +140,46 @@ impl SegmentQuery {
         {
             return Err(invalid("nms_iou", "must be in (0, 1]"));
         }
+        if let Some(w) = self.windows
+            && !(1..=MAX_SEGMENT_WINDOWS).contains(&w)
+        {
+            return Err(invalid(
+                "windows",
+                format!("must be in 1..={MAX_SEGMENT_WINDOWS}"),
+            ));
+        }
+        self.scale_list()?;
         Ok(())
+    }
+
+    /// The parsed [`SegmentQuery::scales`] (`None`: the model's scales).
+    pub fn scale_list(&self) -> Result<Option<Vec<f64>>, ValidationError> {
+        let Some(text) = &self.scales else {
+            return Ok(None);
+        };
+        let mut out = Vec::new();
+        for part in text.split(',') {
+            let v: f64 = part.trim().parse().map_err(|_| {
+                invalid(
+                    "scales",
+                    format!("{part:?} is not a number (want e.g. \"1.19,0.84\")"),
+                )
+            })?;
+            if !(v.is_finite() && (MIN_SEGMENT_SCALE..=MAX_SEGMENT_SCALE).contains(&v)) {
+                return Err(invalid(
+                    "scales",
+                    format!("{v} is outside [{MIN_SEGMENT_SCALE}, {MAX_SEGMENT_SCALE}]"),
+                ));
+            }
+            out.push(v);
+        }
+        if out.len() > MAX_SEGMENT_SCALES {
+            return Err(invalid(
+                "scales",
+                format!("{} scales, at most {MAX_SEGMENT_SCALES}", out.len()),
+            ));
+        }
+        Ok(Some(out))
     }
 }
 
@@ -265,8 +332,25 @@ impl InteractionMeta {
                 ));
             }
         }
+        for (field, t) in [
+            ("started_at_ms", self.started_at_ms),
+            ("finished_at_ms", self.finished_at_ms),
+        ] {
+            if t > MAX_TIMESTAMP_MS {
+                return Err(invalid(
+                    field,
+                    format!("{t} is after 9999-12-31 (at most {MAX_TIMESTAMP_MS} unix ms)"),
+                ));
+            }
+        }
         if self.finished_at_ms < self.started_at_ms {
             return Err(invalid("finished_at_ms", "is before started_at_ms"));
+        }
+        if self.tags.len() > MAX_TAGS {
+            return Err(invalid(
+                "tags",
+                format!("{} tags, at most {MAX_TAGS}", self.tags.len()),
+            ));
         }
         for (k, v) in &self.tags {
             check_id("tags (key)", k)?;
@@ -435,6 +519,24 @@ mod tests {
         let mut m = meta();
         m.robot_id = "x".repeat(MAX_ID_LEN + 1);
         assert!(m.validate().is_err());
+        // Timestamps the store could not keep as signed milliseconds.
+        let mut m = meta();
+        m.finished_at_ms = u64::MAX;
+        assert!(m.validate().is_err());
+        let mut m = meta();
+        m.started_at_ms = MAX_TIMESTAMP_MS + 1;
+        m.finished_at_ms = MAX_TIMESTAMP_MS + 1;
+        assert!(m.validate().is_err());
+        let mut m = meta();
+        m.finished_at_ms = MAX_TIMESTAMP_MS;
+        m.validate().unwrap();
+        let mut m = meta();
+        m.tags = (0..=MAX_TAGS)
+            .map(|i| (format!("k{i}"), "v".into()))
+            .collect();
+        assert!(m.validate().is_err());
+        m.tags.pop_first();
+        m.validate().unwrap();
     }
 
     #[test]
@@ -476,9 +578,45 @@ mod tests {
                 nms_iou: Some(f64::NAN),
                 ..q.clone()
             },
+            SegmentQuery {
+                windows: Some(0),
+                ..q.clone()
+            },
+            SegmentQuery {
+                windows: Some(MAX_SEGMENT_WINDOWS + 1),
+                ..q.clone()
+            },
+            SegmentQuery {
+                scales: Some("1.0,x".into()),
+                ..q.clone()
+            },
+            SegmentQuery {
+                scales: Some("".into()),
+                ..q.clone()
+            },
+            SegmentQuery {
+                scales: Some("2.5".into()),
+                ..q.clone()
+            },
+            SegmentQuery {
+                scales: Some("NaN".into()),
+                ..q.clone()
+            },
+            SegmentQuery {
+                scales: Some(["1"; MAX_SEGMENT_SCALES + 1].join(",")),
+                ..q.clone()
+            },
         ] {
             assert!(bad.validate().is_err(), "{bad:?}");
         }
+        let ok = SegmentQuery {
+            windows: Some(40),
+            scales: Some("1.19, 0.84".into()),
+            ..q.clone()
+        };
+        ok.validate().unwrap();
+        assert_eq!(ok.scale_list().unwrap(), Some(vec![1.19, 0.84]));
+        assert_eq!(q.scale_list().unwrap(), None);
         assert!(serde_json::from_str::<SegmentQuery>(r#"{"maxx":3}"#).is_err());
         let e: SegmentQuery = serde_json::from_str(r#"{"embed":true}"#).unwrap();
         assert!(e.embed);

@@ -10,6 +10,10 @@ use clap::Args;
 
 use crate::label::LabelConfig;
 
+/// Default of [`ServerConfig::max_segment_pixels`]: ~1 s of one `POST /segment` on 2 cores
+/// (fast preset), a 640×480 image at its 7 scales and a 1280×720 one at 4 of them.
+pub const DEFAULT_MAX_SEGMENT_PIXELS: u64 = 6_000_000;
+
 /// A string that never appears in logs or `Debug` output.
 #[derive(Clone, PartialEq, Eq)]
 pub struct Secret(String);
@@ -57,6 +61,12 @@ pub struct ServerConfig {
     /// Largest accepted image in pixels (width × height), checked before decoding (422 above).
     #[arg(long, env = "COMMONFATE_MAX_IMAGE_PIXELS", default_value_t = 4096 * 4096)]
     pub max_image_pixels: u64,
+
+    /// Largest work of one `POST /segment`, in trunk input pixels summed over the scales it
+    /// scans (the image resized by each scale and padded by half a window; 430×350 at the fast
+    /// preset's 7 scales is ~1.9 M). Checked before decoding; 422 above.
+    #[arg(long, env = "COMMONFATE_MAX_SEGMENT_PIXELS", default_value_t = DEFAULT_MAX_SEGMENT_PIXELS)]
+    pub max_segment_pixels: u64,
 
     /// Largest number of cameras one interaction may carry.
     #[arg(long, env = "COMMONFATE_MAX_CAMERAS", default_value_t = 16)]
@@ -163,6 +173,7 @@ impl ServerConfig {
                 .expect("literal address; this is a bug"),
             max_body_bytes: 64 * 1024 * 1024,
             max_image_pixels: 4096 * 4096,
+            max_segment_pixels: DEFAULT_MAX_SEGMENT_PIXELS,
             max_cameras: 16,
             request_timeout_secs: 60,
             ingest_concurrency: 4,

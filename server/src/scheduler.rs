@@ -35,12 +35,37 @@ use crate::label::Outcome;
 use crate::models::{Registration, Registry};
 use crate::store::{ExampleFilter, ModelSource, NewTrainingRun, RunState, Store};
 
-/// Most positive examples one run trains on (the most recent ones): bounds its memory
-/// (≈ 0.45 MB per 430×350 image).
+/// Most positive examples one run trains on (a uniform sample of all of them beyond): bounds
+/// its memory (≈ 0.45 MB per 430×350 image).
 pub const MAX_EXAMPLES: usize = 3000;
 
-/// Most background windows one run trains on (the most recent ones; each a small crop).
+/// Most background windows one run trains on (a uniform sample beyond; each a small crop).
 pub const MAX_BACKGROUNDS: usize = 3000;
+
+/// Keeps a uniform random `keep` of `items` (all of them if there are no more), in their
+/// order; the same `seed` keeps the same ones. Keeping the most recent instead made each
+/// version forget the backgrounds the robots worked on earlier: on the sim, a version's
+/// validation AP@0.3 fell from 0.29 to 0.09 when its parent's scenes dropped out of the
+/// window (docs/results.md).
+pub fn uniform_subset<T>(items: &mut Vec<T>, keep: usize, seed: u64) {
+    use rand::SeedableRng;
+    if items.len() <= keep {
+        return;
+    }
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    let mut chosen = rand::seq::index::sample(&mut rng, items.len(), keep).into_vec();
+    chosen.sort_unstable();
+    let mut next = chosen.into_iter().peekable();
+    let mut i = 0usize;
+    items.retain(|_| {
+        let hit = next.peek() == Some(&i);
+        if hit {
+            next.next();
+        }
+        i += 1;
+        hit
+    });
+}
 
 /// The scheduler. Cheap to clone.
 #[derive(Debug, Clone)]
@@ -179,8 +204,8 @@ impl Scheduler {
         if rows.is_empty() {
             return Ok(StepOutcome::NoPositives);
         }
-        rows.drain(..rows.len().saturating_sub(MAX_EXAMPLES));
-        backgrounds.drain(..backgrounds.len().saturating_sub(MAX_BACKGROUNDS));
+        uniform_subset(&mut rows, MAX_EXAMPLES, upto as u64);
+        uniform_subset(&mut backgrounds, MAX_BACKGROUNDS, !(upto as u64));
         let n_backgrounds = backgrounds.len();
         rows.extend(backgrounds);
         let seen = self.store.labelled_interactions_upto(upto).await?;
@@ -393,4 +418,26 @@ impl Scheduler {
 
 fn parse_id(version: &str) -> Option<i64> {
     crate::store::parse_version_name(version)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::uniform_subset;
+
+    #[test]
+    fn uniform_subset_keeps_an_ordered_spread_sample() {
+        let mut v: Vec<u32> = (0..10_000).collect();
+        uniform_subset(&mut v, 3000, 7);
+        assert_eq!(v.len(), 3000);
+        assert!(v.windows(2).all(|w| w[0] < w[1]), "order kept, no repeats");
+        // Old examples stay: about 30 % of the first half, not none of it.
+        let old = v.iter().filter(|&&x| x < 5000).count();
+        assert!((1300..1700).contains(&old), "{old} of the first half");
+        let mut again: Vec<u32> = (0..10_000).collect();
+        uniform_subset(&mut again, 3000, 7);
+        assert_eq!(v, again, "same seed, same sample");
+        let mut few: Vec<u32> = (0..5).collect();
+        uniform_subset(&mut few, 3000, 7);
+        assert_eq!(few, vec![0, 1, 2, 3, 4]);
+    }
 }

@@ -71,6 +71,15 @@ pub struct WorkArgs {
     /// `min_score` of `POST /segment` (default: the server's).
     #[arg(long, env = "COMMONFATE_MIN_SCORE")]
     pub min_score: Option<f64>,
+    /// `windows` of `POST /segment`: windows sent through the mask head (default: the
+    /// server's, 150). 40 serves a policy choosing among 10 hypotheses and is ~3× cheaper
+    /// for the server.
+    #[arg(long, env = "COMMONFATE_SEGMENT_WINDOWS")]
+    pub segment_windows: Option<u32>,
+    /// `scales` of `POST /segment`, comma separated (default: the model's). One scale near
+    /// the typical object size (e.g. `1.19`) is several times cheaper for the server.
+    #[arg(long, env = "COMMONFATE_SEGMENT_SCALES")]
+    pub segment_scales: Option<String>,
     /// Random picks and places keep this far from the arena border (arena units).
     #[arg(long, env = "COMMONFATE_MARGIN", default_value_t = 40.0)]
     pub margin: f64,
@@ -126,6 +135,8 @@ pub fn run(args: WorkArgs) -> anyhow::Result<()> {
         min_score: args.min_score,
         nms_iou: None,
         embed: false,
+        windows: args.segment_windows,
+        scales: args.segment_scales.clone(),
     };
     segment
         .validate()

@@ -212,6 +212,20 @@ impl Client {
         if q.embed {
             url.push_str("&embed=true");
         }
+        if let Some(w) = q.windows {
+            url.push_str(&format!("&windows={w}"));
+        }
+        if let Some(s) = &q.scales {
+            // Digits, dots and commas only once validated; anything else is escaped.
+            let escaped: String = s
+                .bytes()
+                .map(|b| match b {
+                    b'0'..=b'9' | b'.' | b'-' | b'e' | b'E' => (b as char).to_string(),
+                    _ => format!("%{b:02X}"),
+                })
+                .collect();
+            url.push_str(&format!("&scales={escaped}"));
+        }
         let ct = if image.starts_with(&[0xFF, 0xD8]) {
             "image/jpeg"
         } else {

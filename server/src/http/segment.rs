@@ -33,6 +33,15 @@ pub struct SegmentParams {
     /// `true`: add each hypothesis's L2-normalised feature vector (`embedding`), the trunk's
     /// features pooled inside its mask, for matching segments across images (default false).
     embed: Option<bool>,
+    /// Top-scoring windows (over all scales) sent through the mask head, 1..=500 (default
+    /// 150). The mask head is most of a request's cost: a robot choosing among 10 hypotheses
+    /// is served as well by ~40.
+    windows: Option<u32>,
+    /// Scales to scan instead of the model's, comma separated (e.g. `1.19,0.84`): at most 8,
+    /// each in [0.125, 2] (default: the model's scales, in `GET /models`' config). Fewer
+    /// scales are faster; objects far from the window's size at every chosen scale are
+    /// missed.
+    scales: Option<String>,
 }
 
 /// The media type of an image body: from `Content-Type`, which must be PNG or JPEG.
@@ -58,21 +67,15 @@ fn media_type(headers: &HeaderMap) -> Result<image::ImageFormat, ApiError> {
     }
 }
 
-/// Decodes the body, refusing images over the pixel limit before decoding their pixels.
-fn decode(
-    body: &[u8],
-    format: image::ImageFormat,
-    max_pixels: u64,
-) -> Result<image::RgbImage, ApiError> {
-    let reader = image::ImageReader::with_format(std::io::Cursor::new(body), format);
-    let (w, h) = reader
+/// The image size from the body's header, without decoding pixels.
+fn dimensions(body: &[u8], format: image::ImageFormat) -> Result<(u32, u32), ApiError> {
+    image::ImageReader::with_format(std::io::Cursor::new(body), format)
         .into_dimensions()
-        .map_err(|e| ApiError::Unprocessable(format!("undecodable image: {e}")))?;
-    if u64::from(w) * u64::from(h) > max_pixels {
-        return Err(ApiError::Unprocessable(format!(
-            "image is {w}×{h}, over the limit of {max_pixels} pixels"
-        )));
-    }
+        .map_err(|e| ApiError::Unprocessable(format!("undecodable image: {e}")))
+}
+
+/// Decodes the body (its size already checked against the limits).
+fn decode(body: &[u8], format: image::ImageFormat) -> Result<image::RgbImage, ApiError> {
     let img = image::load_from_memory_with_format(body, format)
         .map_err(|e| ApiError::Unprocessable(format!("undecodable image: {e}")))?;
     Ok(img.to_rgb8())
@@ -122,21 +125,45 @@ pub async fn segment(
     q.validate()
         .map_err(|e| ApiError::BadRequest(e.to_string()))?;
     let format = media_type(&headers)?;
-    if state.engine.active().is_none() {
+    let Some(model) = state.engine.active() else {
         return Err(crate::engine::EngineError::NoModel.into());
-    }
-    let max_pixels = state.config.max_image_pixels;
-    let img = tokio::task::spawn_blocking(move || decode(&body, format, max_pixels))
-        .await
-        .map_err(|e| ApiError::Internal(anyhow::anyhow!("decoding panicked: {e}")))??;
+    };
     let defaults = ProposalOptions::default();
     let options = ProposalOptions {
         max: q.max as usize,
         min_score: q.min_score.map_or(defaults.min_score, |s| s as f32),
         nms_iou: q.nms_iou.unwrap_or(defaults.nms_iou),
         embed: q.embed,
+        windows: q.windows.map_or(defaults.windows, |w| w as usize),
+        scales: q
+            .scale_list()
+            .map_err(|e| ApiError::BadRequest(e.to_string()))?,
         ..defaults
     };
+    // The work is bounded before any pixel is decoded: the header gives the size.
+    let (w, h) = dimensions(&body, format)?;
+    let max_pixels = state.config.max_image_pixels;
+    if u64::from(w) * u64::from(h) > max_pixels {
+        return Err(ApiError::Unprocessable(format!(
+            "image is {w}×{h}, over the limit of {max_pixels} pixels"
+        )));
+    }
+    let work = model.engine.scan_pixels(w, h, &options);
+    let budget = state.config.max_segment_pixels;
+    if work > budget {
+        return Err(ApiError::Unprocessable(format!(
+            "a {w}×{h} image at {} scales is {work} pixels of work, over the server's \
+             budget of {budget} (--max-segment-pixels): send a smaller image or fewer `scales`",
+            options
+                .scales
+                .as_ref()
+                .map_or(model.engine.runtime().geometry().scales.len(), Vec::len)
+        )));
+    }
+    drop(model);
+    let img = tokio::task::spawn_blocking(move || decode(&body, format))
+        .await
+        .map_err(|e| ApiError::Internal(anyhow::anyhow!("decoding panicked: {e}")))??;
     let (width, height) = img.dimensions();
     let started = std::time::Instant::now();
     let out = state.engine.segment(img, options).await?;

@@ -195,6 +195,50 @@ async fn segment_error_statuses() {
 }
 
 #[tokio::test]
+async fn segment_work_is_bounded_before_decoding() {
+    // A uniform 3000×3000 PNG is a few tens of kB and under --max-image-pixels, but at the
+    // model's two scales it is ~11.8 M trunk pixels: over the default budget, refused at once.
+    let (app, _m) = with_model(|_| {}).await;
+    let big = png(&image::RgbImage::from_pixel(
+        3000,
+        3000,
+        image::Rgb([90, 90, 90]),
+    ));
+    assert!(big.len() < 200_000, "{} bytes", big.len());
+    let started = std::time::Instant::now();
+    let (s, v, _) = segment(&app, "", "image/png", big).await;
+    assert_eq!(
+        (s, error_code(&v)),
+        (StatusCode::UNPROCESSABLE_ENTITY, "unprocessable"),
+        "{v}"
+    );
+    assert!(
+        v["error"]["message"]
+            .as_str()
+            .unwrap()
+            .contains("--max-segment-pixels"),
+        "{v}"
+    );
+    assert!(started.elapsed().as_secs_f64() < 2.0);
+
+    // The budget counts the scales asked for: fewer scales fit a tighter budget.
+    let (app, _m) = with_model(|c| c.max_segment_pixels = 20_000).await;
+    let img = scene_png(96, 80);
+    let (s, v, _) = segment(&app, "", "image/png", img.clone()).await;
+    assert_eq!(s, StatusCode::UNPROCESSABLE_ENTITY, "{v}");
+    let (s, v, _) = segment(&app, "?scales=0.5&windows=8", "image/png", img.clone()).await;
+    assert_eq!(s, StatusCode::OK, "{v}");
+    for bad in ["?scales=3", "?scales=a", "?windows=0", "?windows=501"] {
+        let (s, v, _) = segment(&app, bad, "image/png", img.clone()).await;
+        assert_eq!(
+            (s, error_code(&v)),
+            (StatusCode::BAD_REQUEST, "bad_request"),
+            "{bad}"
+        );
+    }
+}
+
+#[tokio::test]
 async fn segment_needs_a_worker_token_when_auth_is_on() {
     let (app, _m) = with_model(|c| {
         c.worker_tokens = vec![Secret::new("w")];

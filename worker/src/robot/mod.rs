@@ -89,20 +89,39 @@ impl Frame {
         })
     }
 
-    /// A frame holding `img` encoded as PNG.
+    /// A frame holding `img` encoded as PNG ([`encode_png`]).
     pub fn from_rgb(img: &image::RgbImage) -> Frame {
-        let mut bytes = Vec::new();
-        img.write_to(
-            &mut std::io::Cursor::new(&mut bytes),
-            image::ImageFormat::Png,
-        )
-        .expect("PNG encoding into memory cannot fail; this is a bug");
         Frame {
-            bytes,
+            bytes: encode_png(img),
             width: img.width(),
             height: img.height(),
         }
     }
+}
+
+/// `img` as PNG with fast deflate and adaptive filtering. On 430×350 sim frames this is
+/// ~16× faster to encode than the `image` crate's default ("balanced") compression for files
+/// under 1 % larger (1.8 vs 30 ms, 316 vs 313 kB on the 2-core machine): the robot encodes
+/// every camera before and after every pick and place, so the default cost more CPU than the
+/// server's segmentation.
+pub fn encode_png(img: &image::RgbImage) -> Vec<u8> {
+    use image::ImageEncoder;
+    use image::codecs::png::{CompressionType, FilterType, PngEncoder};
+    let mut out = Vec::new();
+    PngEncoder::new_with_quality(&mut out, CompressionType::Fast, FilterType::Adaptive)
+        .write_image(
+            img.as_raw(),
+            img.width(),
+            img.height(),
+            image::ExtendedColorType::Rgb8,
+        )
+        .expect("PNG encoding into memory cannot fail; this is a bug");
+    out
+}
+
+/// Writes `img` to `path` as PNG with [`encode_png`]'s settings.
+pub fn save_png(img: &image::RgbImage, path: &std::path::Path) -> std::io::Result<()> {
+    std::fs::write(path, encode_png(img))
 }
 
 /// What a pick did, as far as the robot can tell.
@@ -294,6 +313,21 @@ mod tests {
 
     fn identity() -> [f64; 9] {
         [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]
+    }
+
+    #[test]
+    fn frames_are_lossless_png() {
+        let img = image::RgbImage::from_fn(37, 23, |x, y| {
+            image::Rgb([(x * 7) as u8, (y * 11) as u8, ((x ^ y) * 5) as u8])
+        });
+        let f = Frame::from_rgb(&img);
+        assert_eq!((f.width, f.height), (37, 23));
+        let back = image::load_from_memory_with_format(&f.bytes, image::ImageFormat::Png)
+            .unwrap()
+            .to_rgb8();
+        assert_eq!(back, img);
+        let read = Frame::from_encoded(f.bytes.clone()).unwrap();
+        assert_eq!((read.width, read.height), (37, 23));
     }
 
     #[test]

@@ -282,10 +282,7 @@ pub fn render_bench(frames: usize, seed: u64) -> RenderBench {
     let img = last.expect("at least one frame; this is a bug");
     let t = Instant::now();
     for _ in 0..frames.min(20) {
-        let mut buf = std::io::Cursor::new(Vec::new());
-        img.write_to(&mut buf, image::ImageFormat::Png)
-            .expect("in-memory PNG encoding cannot fail; this is a bug");
-        std::hint::black_box(buf);
+        std::hint::black_box(crate::robot::encode_png(&img));
     }
     let png_ms = t.elapsed().as_secs_f64() * 1000.0 / frames.min(20) as f64;
     RenderBench {
