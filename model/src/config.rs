@@ -24,6 +24,35 @@ use crate::error::ModelError;
 /// top-left feature cell is (i,j), i.e. image pixels `[16j, 16j + window)`).
 pub const STRIDE: usize = 16;
 
+/// Bounds of a valid [`NetConfig`]: far above every preset, far below what would exhaust a
+/// server's memory while loading (a model is also refused when [`NetConfig::serving_bytes`]
+/// at [`REFERENCE_FRAME`] exceeds [`MAX_SERVING_BYTES`]).
+pub mod limits {
+    /// Largest window side in pixels.
+    pub const MAX_WINDOW: usize = 512;
+    /// Most scales.
+    pub const MAX_SCALES: usize = 16;
+    /// Smallest scale.
+    pub const MIN_SCALE: f64 = 1.0 / 16.0;
+    /// Largest scale.
+    pub const MAX_SCALE: f64 = 4.0;
+    /// Most residual stages, and blocks per stage.
+    pub const MAX_STAGES: usize = 8;
+    /// Most blocks per stage.
+    pub const MAX_BLOCKS: usize = 16;
+    /// Widest layer (channels of any conv, hidden width of any head).
+    pub const MAX_WIDTH: usize = 4096;
+    /// Largest stem kernel.
+    pub const MAX_STEM_KERNEL: usize = 15;
+    /// Largest mask side.
+    pub const MAX_MASK_SIZE: usize = 256;
+    /// The frame a served model must fit in memory for: 640×480.
+    pub const REFERENCE_FRAME: (usize, usize) = (640, 480);
+    /// Most estimated bytes of one request on [`REFERENCE_FRAME`] (4 GiB).
+    pub const MAX_SERVING_BYTES: u64 = 4 << 30;
+}
+pub use limits::{MAX_SERVING_BYTES, REFERENCE_FRAME};
+
 /// One residual stage of the trunk: `blocks` basic blocks of `channels`, the first with
 /// `stride` (1 or 2).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -262,7 +291,133 @@ impl NetConfig {
 
     /// Checks the invariants the network and the model contract rely on.
     pub fn validate(&self) -> Result<(), ModelError> {
+        self.validate_shape()?;
+        let (w, h) = REFERENCE_FRAME;
+        let bytes = self.serving_bytes(w, h);
+        if bytes > MAX_SERVING_BYTES {
+            return Err(ModelError::Config(format!(
+                "serving a {w}×{h} frame would take ~{:.1} GiB (estimated: the trunk's \
+                 activations and im2col buffers at every scale), over the limit of {} GiB",
+                bytes as f64 / f64::from(1u32 << 30),
+                MAX_SERVING_BYTES >> 30
+            )));
+        }
+        Ok(())
+    }
+
+    /// An upper estimate of the memory one request on a `width`×`height` image takes: at
+    /// every scale (they may run at once), the largest conv's input, im2col buffer and output
+    /// in f32, plus the parameters. Coarse (tract's own buffers are not modelled) but
+    /// monotone in every size, which is what a bound before loading needs.
+    pub fn serving_bytes(&self, width: usize, height: usize) -> u64 {
+        let pad = self.window / 2;
+        let mut total: u64 = 0;
+        for &s in &self.scales {
+            let sw = ((width as f64 * s).round() as u64).max(1) + 2 * pad as u64;
+            let sh = ((height as f64 * s).round() as u64).max(1) + 2 * pad as u64;
+            let pixels = sw.saturating_mul(sh);
+            let k = self.stem_kernel as u64;
+            let mut stride = self.stem_stride.max(1) as u64;
+            let mut px = pixels / (stride * stride);
+            let mut ch = self.stem_channels as u64;
+            // Stem: 3-channel input, k²·3 im2col, output.
+            let mut peak = pixels * 3 + px * (k * k * 3 + ch);
+            if self.stem_pool {
+                stride *= 2;
+                px = pixels / (stride * stride);
+            }
+            for st in &self.stages {
+                let out_stride = stride * st.stride.max(1) as u64;
+                let out_px = pixels / (out_stride * out_stride);
+                let c = st.channels as u64;
+                peak = peak.max(px * ch + out_px * (9 * ch.max(c) + c));
+                stride = out_stride;
+                px = out_px;
+                ch = c;
+            }
+            let f = self.feature_channels as u64;
+            let cells = (self.window / STRIDE) as u64;
+            let hidden = self.score_hidden.first().copied().unwrap_or(0) as u64;
+            // The score head's k×k valid conv over the feature map.
+            peak = peak.max(px * (ch + f + cells * cells * f + hidden));
+            total = total.saturating_add(peak.saturating_mul(4));
+        }
+        total.saturating_add(self.parameter_estimate().saturating_mul(4))
+    }
+
+    /// Parameters of the convolutions and fully connected layers (biases and norms left out).
+    fn parameter_estimate(&self) -> u64 {
+        let k = self.stem_kernel as u64;
+        let mut n = k * k * 3 * self.stem_channels as u64;
+        let mut ch = self.stem_channels as u64;
+        for st in &self.stages {
+            let c = st.channels as u64;
+            n += st.blocks as u64 * 9 * (ch * c + c * c) + ch * c;
+            ch = c;
+        }
+        let f = self.feature_channels as u64;
+        let cells = (self.window / STRIDE) as u64;
+        n += ch * f;
+        let mut prev = cells * cells * f;
+        for &hdn in &self.score_hidden {
+            n += prev * hdn as u64;
+            prev = hdn as u64;
+        }
+        let m = self.mask_size as u64;
+        n + cells * cells * f * self.mask_hidden as u64 + self.mask_hidden as u64 * m * m
+    }
+
+    /// The structural checks of [`NetConfig::validate`] (geometry and [`limits`]).
+    fn validate_shape(&self) -> Result<(), ModelError> {
+        use limits::*;
         let bad = |m: String| Err(ModelError::Config(m));
+        if self.window > MAX_WINDOW {
+            return bad(format!("window {} is over {MAX_WINDOW}", self.window));
+        }
+        if self.scales.len() > MAX_SCALES
+            || self
+                .scales
+                .iter()
+                .any(|s| !(MIN_SCALE..=MAX_SCALE).contains(s))
+        {
+            return bad(format!(
+                "scales must be at most {MAX_SCALES}, each in [{MIN_SCALE}, {MAX_SCALE}]; got {:?}",
+                self.scales
+            ));
+        }
+        if self.stages.len() > MAX_STAGES || self.stages.iter().any(|s| s.blocks > MAX_BLOCKS) {
+            return bad(format!(
+                "at most {MAX_STAGES} stages of at most {MAX_BLOCKS} blocks"
+            ));
+        }
+        let widths = [
+            self.stem_channels,
+            self.feature_channels,
+            self.mask_hidden,
+            self.refine_channels,
+            self.refine_hidden,
+        ];
+        if widths
+            .iter()
+            .chain(self.stages.iter().map(|s| &s.channels))
+            .chain(self.score_hidden.iter())
+            .any(|&c| c > MAX_WIDTH)
+            || self.score_hidden.len() > MAX_STAGES
+        {
+            return bad(format!(
+                "every width (channels, hidden sizes) must be at most {MAX_WIDTH}, with at most \
+                 {MAX_STAGES} score layers"
+            ));
+        }
+        if self.stem_kernel > MAX_STEM_KERNEL {
+            return bad(format!("stem_kernel over {MAX_STEM_KERNEL}"));
+        }
+        if self.mask_size > MAX_MASK_SIZE {
+            return bad(format!("mask_size over {MAX_MASK_SIZE}"));
+        }
+        if self.context > 16 {
+            return bad("context over 16 cells".into());
+        }
         if self.stride != STRIDE {
             return bad(format!("stride must be {STRIDE}, got {}", self.stride));
         }
@@ -343,6 +498,49 @@ mod tests {
             assert_eq!(c.preset, name);
         }
         assert!(NetConfig::preset("huge").is_err());
+    }
+
+    #[test]
+    fn absurd_geometry_is_refused_before_any_allocation() {
+        // The presets are far inside the bounds.
+        for name in ["fast", "paper", "tiny"] {
+            let b = NetConfig::preset(name).unwrap().serving_bytes(640, 480);
+            assert!(b < MAX_SERVING_BYTES / 4, "{name}: {b} bytes");
+        }
+        let fast = NetConfig::fast();
+        type Tweak = fn(&mut NetConfig);
+        let cases: Vec<(&str, Tweak)> = vec![
+            ("huge scale", (|c: &mut NetConfig| c.scales = vec![1000.0])),
+            ("tiny scale", (|c: &mut NetConfig| c.scales = vec![0.001])),
+            (
+                "many scales",
+                (|c: &mut NetConfig| c.scales = vec![1.0; 17]),
+            ),
+            ("window", (|c: &mut NetConfig| c.window = 4096)),
+            (
+                "channels",
+                (|c: &mut NetConfig| c.stages[0].channels = 100_000),
+            ),
+            ("blocks", (|c: &mut NetConfig| c.stages[2].blocks = 1000)),
+            ("mask", (|c: &mut NetConfig| c.mask_size = 4096)),
+            ("hidden", (|c: &mut NetConfig| c.mask_hidden = 1 << 20)),
+            // Inside every single bound, but ~tens of GiB to serve one frame.
+            (
+                "memory",
+                (|c: &mut NetConfig| {
+                    c.window = 512;
+                    c.scales = vec![4.0; 16];
+                    c.stem_channels = 1024;
+                    c.mask_size = 4 * 32;
+                }),
+            ),
+        ];
+        for (what, tweak) in cases {
+            let mut c = fast.clone();
+            tweak(&mut c);
+            let e = c.validate().expect_err(what).to_string();
+            assert_eq!(what == "memory", e.contains("GiB"), "{what}: {e}");
+        }
     }
 
     #[test]

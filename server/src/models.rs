@@ -122,6 +122,25 @@ impl Registry {
             .map_err(RegistryError::Invalid)
     }
 
+    /// Removes the staging directories (`.incoming-*`, `.upload-*`) a killed process left in
+    /// the models directory: no version points at them. Returns how many were removed.
+    pub fn sweep_leftovers(&self) -> usize {
+        let Ok(entries) = std::fs::read_dir(&self.models_dir) else {
+            return 0;
+        };
+        let mut removed = 0;
+        for e in entries.flatten() {
+            let name = e.file_name().to_string_lossy().into_owned();
+            if (name.starts_with(".incoming-") || name.starts_with(".upload-"))
+                && std::fs::remove_dir_all(e.path()).is_ok()
+            {
+                tracing::info!(dir = %name, "removed a model staging directory left by an earlier process");
+                removed += 1;
+            }
+        }
+        removed
+    }
+
     /// Copies the model files of `src` into the store, loads and probes them, and registers
     /// a version. Returns the version and the loaded model (ready to swap in). Nothing is
     /// registered, and no file is left, when any step fails.
@@ -139,10 +158,7 @@ impl Registry {
                 )));
             }
         }
-        let config_text = std::fs::read_to_string(src.join("config.json"))
-            .map_err(io(format!("reading {}/config.json", src.display())))?;
-        let config: serde_json::Value = serde_json::from_str(&config_text)
-            .map_err(|e| RegistryError::Invalid(format!("config.json: {e}")))?;
+        let config = read_config(src)?;
         let sha = onnx_sha256(src)?;
         std::fs::create_dir_all(&self.models_dir)
             .map_err(io(format!("creating {}", self.models_dir.display())))?;
@@ -240,14 +256,19 @@ impl Registry {
     /// stored version), else re-activates the version that was active. A stored active
     /// version that no longer loads is logged and left out (the server then answers 503).
     pub async fn restore(&self, cli_model: Option<&Path>) -> Result<(), RegistryError> {
+        self.sweep_leftovers();
         if let Some(dir) = cli_model {
             let sha = onnx_sha256(dir)?;
+            let config = read_config(dir)?;
+            // The same graphs with another config.json are another model.
             let existing = self
                 .store
                 .list_model_versions()
                 .await?
                 .into_iter()
-                .find(|v| v.onnx_sha256 == sha && self.version_dir(v).is_dir());
+                .find(|v| {
+                    v.onnx_sha256 == sha && v.config == config && self.version_dir(v).is_dir()
+                });
             match existing {
                 Some(v) => {
                     self.activate(v.id).await?;
@@ -280,4 +301,28 @@ impl Registry {
         }
         Ok(())
     }
+}
+
+/// Largest `config.json` accepted (every preset's is under 2 kB).
+pub const MAX_CONFIG_BYTES: u64 = 64 * 1024;
+
+/// Reads and checks `dir/config.json` before anything is copied or loaded: its size, that it
+/// is a network configuration, and its geometry against the documented bounds and memory
+/// estimate (`NetConfig::validate`), so an absurd model is refused without allocating for it.
+fn read_config(dir: &Path) -> Result<serde_json::Value, RegistryError> {
+    let path = dir.join("config.json");
+    let len = std::fs::metadata(&path)
+        .map_err(io(format!("reading {}", path.display())))?
+        .len();
+    if len > MAX_CONFIG_BYTES {
+        return Err(RegistryError::Invalid(format!(
+            "config.json is {len} bytes, over the limit of {MAX_CONFIG_BYTES}"
+        )));
+    }
+    let text = std::fs::read_to_string(&path).map_err(io(format!("reading {}", path.display())))?;
+    let net: commonfate_model::config::NetConfig = serde_json::from_str(&text)
+        .map_err(|e| RegistryError::Invalid(format!("config.json: {e}")))?;
+    net.validate()
+        .map_err(|e| RegistryError::Invalid(format!("config.json: {e}")))?;
+    serde_json::from_str(&text).map_err(|e| RegistryError::Invalid(format!("config.json: {e}")))
 }

@@ -159,6 +159,9 @@ pub async fn upload_model(
     ));
     std::fs::create_dir_all(&staging)
         .map_err(|e| ApiError::Internal(anyhow::anyhow!("creating {}: {e}", staging.display())))?;
+    // Removed however this ends: an error, the client going away mid-body, or a timeout
+    // while the model loads (the load then finishes in its own task and cleans up after it).
+    let guard = RemoveOnDrop(staging.clone());
     let result = async {
         let mut seen = std::collections::HashSet::new();
         while let Some(field) = form.next_field().await? {
@@ -178,28 +181,45 @@ pub async fn upload_model(
             std::fs::write(staging.join(&name), &bytes)
                 .map_err(|e| ApiError::Internal(anyhow::anyhow!("writing {name}: {e}")))?;
         }
-        let (v, loaded) = state
-            .registry
-            .register_dir(
-                &staging,
-                Registration {
-                    source: ModelSource::Upload,
-                    parent_id: None,
-                    interactions_seen: None,
-                    data: None,
-                    metrics: serde_json::json!({}),
-                },
-            )
-            .await?;
-        if q.activate {
-            state.registry.activate_loaded(v.id, loaded).await?;
-            return Ok(ModelVersion { active: true, ..v });
-        }
-        Ok(v)
+        // Loading and probing run in a task of their own, so a request that times out or is
+        // dropped does not leave a half-registered model or its files behind.
+        let registry = state.registry.clone();
+        let staging = staging.clone();
+        let activate = q.activate;
+        tokio::spawn(async move {
+            let _guard = guard;
+            let (v, loaded) = registry
+                .register_dir(
+                    &staging,
+                    Registration {
+                        source: ModelSource::Upload,
+                        parent_id: None,
+                        interactions_seen: None,
+                        data: None,
+                        metrics: serde_json::json!({}),
+                    },
+                )
+                .await?;
+            if activate {
+                registry.activate_loaded(v.id, loaded).await?;
+                return Ok(ModelVersion { active: true, ..v });
+            }
+            Ok::<_, ApiError>(v)
+        })
+        .await
+        .map_err(|e| ApiError::Internal(anyhow::anyhow!("model registration panicked: {e}")))?
     }
     .await;
-    let _ = std::fs::remove_dir_all(&staging);
     Ok((StatusCode::CREATED, Json(result?)))
+}
+
+/// Removes a staging directory when dropped.
+struct RemoveOnDrop(std::path::PathBuf);
+
+impl Drop for RemoveOnDrop {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.0);
+    }
 }
 
 /// Serve this version (admin): it is loaded and probed first, then swapped in between two

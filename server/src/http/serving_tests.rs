@@ -332,6 +332,94 @@ async fn models_list_get_onnx_upload_activate() {
 }
 
 #[tokio::test]
+async fn absurd_model_geometry_is_refused_before_loading() {
+    let (app, _m) = with_model(|_| {}).await;
+    let m = tempfile::tempdir().unwrap();
+    write_model(m.path(), 2);
+    let models_dir = app.state.config.data.join("models");
+    let entries = || std::fs::read_dir(&models_dir).unwrap().count();
+    let before = entries();
+    let mut parts = model_parts(m.path());
+    let mut cfg: Value = serde_json::from_slice(&parts[0].2).unwrap();
+    cfg["scales"] = serde_json::json!([1000.0]);
+    parts[0].2 = serde_json::to_vec(&cfg).unwrap();
+    let started = std::time::Instant::now();
+    let (s, v) = upload(&app, &parts, "?activate=true", None).await;
+    assert_eq!(
+        (s, error_code(&v)),
+        (StatusCode::UNPROCESSABLE_ENTITY, "unprocessable"),
+        "{v}"
+    );
+    assert!(
+        v["error"]["message"].as_str().unwrap().contains("scales"),
+        "{v}"
+    );
+    assert!(started.elapsed().as_secs_f64() < 5.0);
+    // An oversized config.json is refused too; neither leaves a file behind.
+    let mut parts = model_parts(m.path());
+    let mut cfg: Value = serde_json::from_slice(&parts[0].2).unwrap();
+    cfg["padding"] = Value::String("x".repeat(100_000));
+    parts[0].2 = serde_json::to_vec(&cfg).unwrap();
+    let (s, v) = upload(&app, &parts, "", None).await;
+    assert_eq!(s, StatusCode::UNPROCESSABLE_ENTITY, "{v}");
+    assert_eq!(entries(), before);
+    assert_eq!(
+        app.state.store.list_model_versions().await.unwrap().len(),
+        1
+    );
+}
+
+#[tokio::test]
+async fn restore_sweeps_staging_leftovers_and_matches_models_by_config_too() {
+    let app = TestApp::new(|_| {}).await;
+    let models_dir = app.state.config.data.join("models");
+    for d in [".upload-1-2", ".incoming-3"] {
+        std::fs::create_dir_all(models_dir.join(d)).unwrap();
+        std::fs::write(models_dir.join(d).join("trunk.onnx"), b"partial").unwrap();
+    }
+    let m = tempfile::tempdir().unwrap();
+    write_model(&m.path().join("a"), 1);
+    app.state
+        .registry
+        .restore(Some(&m.path().join("a")))
+        .await
+        .unwrap();
+    assert!(!models_dir.join(".upload-1-2").exists());
+    assert!(!models_dir.join(".incoming-3").exists());
+    // The same directory again: the stored version is reused.
+    app.state
+        .registry
+        .restore(Some(&m.path().join("a")))
+        .await
+        .unwrap();
+    assert_eq!(
+        app.state.store.list_model_versions().await.unwrap().len(),
+        1
+    );
+    // The same ONNX graphs with another config.json: another model, registered and served.
+    let b = m.path().join("b");
+    std::fs::create_dir_all(&b).unwrap();
+    for f in ["trunk.onnx", "mask.onnx", "weights.bpk", "config.json"] {
+        std::fs::copy(m.path().join("a").join(f), b.join(f)).unwrap();
+    }
+    let mut cfg: Value =
+        serde_json::from_slice(&std::fs::read(b.join("config.json")).unwrap()).unwrap();
+    cfg["scales"] = serde_json::json!([1.0]);
+    std::fs::write(b.join("config.json"), serde_json::to_vec(&cfg).unwrap()).unwrap();
+    app.state.registry.restore(Some(&b)).await.unwrap();
+    let versions = app.state.store.list_model_versions().await.unwrap();
+    assert_eq!(versions.len(), 2);
+    let active = app
+        .state
+        .store
+        .active_model_version()
+        .await
+        .unwrap()
+        .unwrap();
+    assert_eq!(active.config["scales"], serde_json::json!([1.0]));
+}
+
+#[tokio::test]
 async fn corrupt_models_are_refused_and_the_old_one_keeps_serving() {
     let (app, _m) = with_model(|_| {}).await;
     let m = tempfile::tempdir().unwrap();
