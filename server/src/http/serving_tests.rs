@@ -332,44 +332,6 @@ async fn models_list_get_onnx_upload_activate() {
 }
 
 #[tokio::test]
-async fn absurd_model_geometry_is_refused_before_loading() {
-    let (app, _m) = with_model(|_| {}).await;
-    let m = tempfile::tempdir().unwrap();
-    write_model(m.path(), 2);
-    let models_dir = app.state.config.data.join("models");
-    let entries = || std::fs::read_dir(&models_dir).unwrap().count();
-    let before = entries();
-    let mut parts = model_parts(m.path());
-    let mut cfg: Value = serde_json::from_slice(&parts[0].2).unwrap();
-    cfg["scales"] = serde_json::json!([1000.0]);
-    parts[0].2 = serde_json::to_vec(&cfg).unwrap();
-    let started = std::time::Instant::now();
-    let (s, v) = upload(&app, &parts, "?activate=true", None).await;
-    assert_eq!(
-        (s, error_code(&v)),
-        (StatusCode::UNPROCESSABLE_ENTITY, "unprocessable"),
-        "{v}"
-    );
-    assert!(
-        v["error"]["message"].as_str().unwrap().contains("scales"),
-        "{v}"
-    );
-    assert!(started.elapsed().as_secs_f64() < 5.0);
-    // An oversized config.json is refused too; neither leaves a file behind.
-    let mut parts = model_parts(m.path());
-    let mut cfg: Value = serde_json::from_slice(&parts[0].2).unwrap();
-    cfg["padding"] = Value::String("x".repeat(100_000));
-    parts[0].2 = serde_json::to_vec(&cfg).unwrap();
-    let (s, v) = upload(&app, &parts, "", None).await;
-    assert_eq!(s, StatusCode::UNPROCESSABLE_ENTITY, "{v}");
-    assert_eq!(entries(), before);
-    assert_eq!(
-        app.state.store.list_model_versions().await.unwrap().len(),
-        1
-    );
-}
-
-#[tokio::test]
 async fn restore_sweeps_staging_leftovers_and_matches_models_by_config_too() {
     let app = TestApp::new(|_| {}).await;
     let models_dir = app.state.config.data.join("models");
@@ -427,6 +389,36 @@ async fn corrupt_models_are_refused_and_the_old_one_keeps_serving() {
     let models_dir = app.state.config.data.join("models");
     let entries = || std::fs::read_dir(&models_dir).unwrap().count();
     let before = entries();
+
+    // Absurd geometry is refused before loading.
+    let mut parts = model_parts(m.path());
+    let mut cfg: Value = serde_json::from_slice(&parts[0].2).unwrap();
+    cfg["scales"] = serde_json::json!([1000.0]);
+    parts[0].2 = serde_json::to_vec(&cfg).unwrap();
+    let started = std::time::Instant::now();
+    let (s, v) = upload(&app, &parts, "?activate=true", None).await;
+    assert_eq!(
+        (s, error_code(&v)),
+        (StatusCode::UNPROCESSABLE_ENTITY, "unprocessable"),
+        "{v}"
+    );
+    assert!(
+        v["error"]["message"].as_str().unwrap().contains("scales"),
+        "{v}"
+    );
+    assert!(started.elapsed().as_secs_f64() < 5.0);
+    // An oversized config.json is refused too; neither leaves a file behind.
+    let mut parts = model_parts(m.path());
+    let mut cfg: Value = serde_json::from_slice(&parts[0].2).unwrap();
+    cfg["padding"] = Value::String("x".repeat(100_000));
+    parts[0].2 = serde_json::to_vec(&cfg).unwrap();
+    let (s, v) = upload(&app, &parts, "", None).await;
+    assert_eq!(s, StatusCode::UNPROCESSABLE_ENTITY, "{v}");
+    assert_eq!(entries(), before);
+    assert_eq!(
+        app.state.store.list_model_versions().await.unwrap().len(),
+        1
+    );
 
     // A corrupt trunk.onnx is refused at upload: 422, nothing registered, nothing left.
     let mut parts = model_parts(m.path());
