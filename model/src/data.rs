@@ -375,6 +375,18 @@ pub struct SamplingConfig {
     /// picks), when it has any; the rest are hard and random negatives as before.
     #[serde(default = "default_background_fraction")]
     pub background_fraction: f64,
+    /// Copy-paste: share of the crops built around a labelled object (positives and hard
+    /// negatives) whose pixels off the object's mask are replaced by another background
+    /// (0 = off). The object then comes on backgrounds its own image never showed, so the
+    /// network cannot tie "object" to the few table textures the robot saw.
+    #[serde(default)]
+    pub paste: f64,
+    /// Of those pastes, the share whose new background is a random texture (oriented
+    /// gratings of random period, sharpness and colours) rather than a random window of
+    /// another training image; the same share of random negatives becomes a pure texture
+    /// crop, so patterns alone are background.
+    #[serde(default)]
+    pub paste_texture: f64,
 }
 
 /// 0.2: on the sim a third of the windows lie on a real object (a missed grasp looks like
@@ -446,6 +458,8 @@ impl Default for SamplingConfig {
             saturation: 0.5,
             rotate: 45.0,
             background_fraction: default_background_fraction(),
+            paste: 0.0,
+            paste_texture: 0.0,
         }
     }
 }
@@ -723,7 +737,27 @@ impl Sampler {
                 self.negative()
             };
             let aug = self.augment();
+            let start = out.images.len();
             render_crop(self.data.image(img), &w, &self.net, &aug, &mut out.images);
+            let paste = self.cfg.paste > 0.0 && self.rng.random_bool(self.cfg.paste.min(1.0));
+            if paste {
+                let texture = self.rng.random_bool(self.cfg.paste_texture.clamp(0.0, 1.0));
+                let donor = if texture {
+                    self.texture_crop()
+                } else {
+                    self.donor_crop(w.f)
+                };
+                let crop = &mut out.images[start..];
+                match obj {
+                    Some(o) => {
+                        let keep = crop_mask(&self.data.image(img).objects[o], &w, &self.net, &aug);
+                        paste_over(crop, &donor, &keep);
+                    }
+                    // A random or background negative: only a texture replaces it whole.
+                    None if texture => crop.copy_from_slice(&donor),
+                    None => {}
+                }
+            }
             out.labels.push(if positive { 1.0 } else { 0.0 });
             if kind == BatchKind::Mask {
                 let obj = obj.expect("mask batches hold positives only; this is a bug");
@@ -776,6 +810,66 @@ impl Sampler {
         }
     }
 
+    /// The crop of a random window of a random image at about scale `f`, with its own
+    /// augmentation: another background for a pasted object.
+    fn donor_crop(&mut self, f: f64) -> Vec<f32> {
+        let img = self.rng.random_range(0..self.data.len());
+        let (iw, ih) = {
+            let im = &self.data.image(img).rgb;
+            (f64::from(im.width()), f64::from(im.height()))
+        };
+        let w = Window {
+            cx: self.rng.random_range(0.0..iw.max(1.0)),
+            cy: self.rng.random_range(0.0..ih.max(1.0)),
+            f: f * 2f64.powf(self.rng.random_range(-0.5..=0.5)),
+        };
+        let aug = self.augment();
+        let mut out = Vec::new();
+        render_crop(self.data.image(img), &w, &self.net, &aug, &mut out);
+        out
+    }
+
+    /// A random texture crop: one to three oriented gratings of random period and phase,
+    /// summed and passed through a sigmoid of random sharpness (from soft waves to hard
+    /// stripes and checkers), blending two random colours, plus pixel noise.
+    fn texture_crop(&mut self) -> Vec<f32> {
+        let crop = self.net.crop();
+        let waves: Vec<(f64, f64, f64)> = (0..self.rng.random_range(1..=3))
+            .map(|_| {
+                let angle = self.rng.random_range(0.0..std::f64::consts::PI);
+                let period = 2f64.powf(self.rng.random_range(2.0..=(crop as f64 / 2.0).log2()));
+                let k = std::f64::consts::TAU / period;
+                let phase = self.rng.random_range(0.0..std::f64::consts::TAU);
+                (k * angle.cos(), k * angle.sin(), phase)
+            })
+            .collect();
+        let sharp = 2f64.powf(self.rng.random_range(-1.0..=4.0));
+        let colours: [[f32; 3]; 2] =
+            [0; 2].map(|_| [0; 3].map(|_| self.rng.random_range(0.0..=1.0)));
+        let noise = self.rng.random_range(0.0..=0.08f32);
+        let plane = crop * crop;
+        let mut out = vec![0.0; 3 * plane];
+        for v in 0..crop {
+            for u in 0..crop {
+                let s: f64 = waves
+                    .iter()
+                    .map(|&(kx, ky, ph)| (kx * u as f64 + ky * v as f64 + ph).sin())
+                    .sum();
+                let t = (1.0 / (1.0 + (-sharp * s).exp())) as f32;
+                for c in 0..3 {
+                    let n = if noise > 0.0 {
+                        self.rng.random_range(-noise..=noise)
+                    } else {
+                        0.0
+                    };
+                    let val = colours[0][c] * (1.0 - t) + colours[1][c] * t + n;
+                    out[c * plane + v * crop + u] = val.clamp(0.0, 1.0);
+                }
+            }
+        }
+        out
+    }
+
     fn negative(&mut self) -> (usize, Window, Option<usize>) {
         if !self.backgrounds.is_empty()
             && self
@@ -789,7 +883,7 @@ impl Sampler {
             if self.rng.random_bool(self.cfg.hard_fraction) {
                 let (img, o) = self.random_object();
                 if let Some(w) = self.hard_negative(img, o) {
-                    return (img, w, None);
+                    return (img, w, Some(o));
                 }
             } else if !self.random_pool.is_empty() {
                 let img = self.random_pool[self.rng.random_range(0..self.random_pool.len())];
@@ -853,6 +947,37 @@ pub fn render_crop(
             for c in 0..3 {
                 let val = grey + (rgb[aug.perm[c]] - grey) * aug.saturation;
                 out[start + c * plane + row * crop + col] = (val * aug.gain[c]).clamp(0.0, 1.0);
+            }
+        }
+    }
+}
+
+/// Whether each sample of the crop grid of `w` (row-major, as `aug` places the crop's
+/// pixels) lies on `obj`: the pixels a paste keeps.
+pub fn crop_mask(obj: &Instance, w: &Window, net: &NetConfig, aug: &Augment) -> Vec<bool> {
+    let crop = net.crop();
+    let half = crop as f64 / 2.0;
+    let mut keep = vec![false; crop * crop];
+    for v in 0..crop {
+        let dy = (v as f64 + 0.5 - half) / w.f;
+        for u in 0..crop {
+            let (ox, oy) = aug.rotate((u as f64 + 0.5 - half) / w.f, dy);
+            let (x, y) = ((w.cx + ox).floor() as i64, (w.cy + oy).floor() as i64);
+            let (row, col) = aug.place(v, u, crop);
+            keep[row * crop + col] = obj.contains(x, y);
+        }
+    }
+    keep
+}
+
+/// Replaces the pixels of `crop` (`[3, side, side]` planes) where `keep` is false by
+/// `donor`'s.
+fn paste_over(crop: &mut [f32], donor: &[f32], keep: &[bool]) {
+    let plane = keep.len();
+    for c in 0..3 {
+        for (i, &k) in keep.iter().enumerate() {
+            if !k {
+                crop[c * plane + i] = donor[c * plane + i];
             }
         }
     }

@@ -135,6 +135,16 @@ pub struct TrainArgs {
     /// writes them), when it has any; 0 ignores them.
     #[arg(long, default_value_t = 0.2, value_parser = parse_fraction)]
     pub background_fraction: f64,
+    /// Copy-paste augmentation: share of the crops around a labelled object whose pixels off
+    /// its mask get another background (a random window of another image, or a random
+    /// texture, see --paste-texture); 0 = off.
+    #[arg(long, default_value_t = SamplingConfig::default().paste, value_parser = parse_fraction)]
+    pub paste: f64,
+    /// Share of the pastes whose background is a random texture (gratings of random period,
+    /// sharpness and colours) instead of another image; the same share of random negatives
+    /// becomes a pure texture crop.
+    #[arg(long, default_value_t = SamplingConfig::default().paste_texture, value_parser = parse_fraction)]
+    pub paste_texture: f64,
     /// Time budget in minutes: stop when it is spent even if --steps are not done; the
     /// learning-rate steps then fall at 60 % and 85 % of the budget (or of --steps, whichever
     /// comes first). The steps taken depend on the machine's speed.
@@ -176,6 +186,8 @@ impl TrainArgs {
             sampling.rotate = r;
         }
         sampling.background_fraction = self.background_fraction;
+        sampling.paste = self.paste;
+        sampling.paste_texture = self.paste_texture;
         TrainConfig {
             steps: self.steps,
             sampling,
