@@ -26,6 +26,9 @@ pub enum BenchCommand {
     /// The paper's Table 1 and 2×2 generalisation analysis on the sim: bottom-up, strong
     /// supervision, self-supervised CE / RSL / + human labels, 3 seeds; a markdown table.
     Experiments(crate::experiments::ExperimentsArgs),
+    /// Normal `/segment` and upload latency idle and under abuse (oversized-work images,
+    /// stalled uploads, clients that hang up): p50/p95 of both phases and their ratio.
+    Abuse(crate::abuse::BenchAbuseArgs),
     /// The learning curve (paper Fig. 3a): the active loop at growing interaction budgets
     /// through the fast in-process collection path, each stage continuing from the last
     /// version, beside strong supervision, bottom-up, CE vs RSL and passive pairs.
@@ -70,6 +73,7 @@ pub fn run(cmd: BenchCommand) -> anyhow::Result<()> {
         BenchCommand::Segment(a) => segment(a),
         BenchCommand::Experiments(a) => crate::experiments::run(a),
         BenchCommand::Curve(a) => crate::curve::run(a),
+        BenchCommand::Abuse(a) => crate::abuse::run(a),
     }
 }
 

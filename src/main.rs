@@ -2,6 +2,7 @@
 
 use clap::{Parser, Subcommand};
 
+mod abuse;
 mod bench;
 mod collect;
 mod curve;
@@ -27,7 +28,8 @@ enum Command {
     Serve(commonfate_server::cli::ServeArgs),
     /// Export the self-labelled examples of a server data dir as a COCO directory.
     Export(commonfate_server::cli::ExportArgs),
-    /// Benchmarks: `bench segment`, `bench ingest`, `bench train`, `bench experiments`.
+    /// Benchmarks: `bench segment`, `bench ingest`, `bench train`, `bench abuse`,
+    /// `bench experiments`, `bench curve`.
     #[command(subcommand)]
     Bench(bench::BenchCommand),
     /// Train the segmentation network on COCO directories and write a model directory.

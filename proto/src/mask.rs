@@ -1191,4 +1191,21 @@ mod tests {
             (s >> 33).is_multiple_of(3)
         })
     }
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(400))]
+        /// Fuzz of RLE decoding (hostile COCO files, stored rows): any counts string, in
+        /// or out of the alphabet, with any small size decodes to a mask of that size or
+        /// fails with an error; never a panic.
+        #[test]
+        fn prop_any_rle_decodes_or_errs(counts in "[0-o]{0,40}|.{0,40}", h in 0u32..48, w in 0u32..48) {
+            let rle = Rle { size: [h, w], counts };
+            if let Ok(m) = Mask::from_rle(&rle) {
+                prop_assert_eq!((m.width(), m.height()), (w, h));
+                prop_assert_eq!(rle.area().unwrap(), m.area());
+            }
+            let _ = rle.bbox();
+            let _ = serde_json::from_str::<Rle>(&serde_json::to_string(&rle).unwrap());
+        }
+    }
 }

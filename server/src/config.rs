@@ -84,6 +84,17 @@ pub struct ServerConfig {
     #[arg(long, env = "COMMONFATE_INGEST_QUEUE", default_value_t = 64)]
     pub ingest_queue: usize,
 
+    /// Of the uploads admitted (`--ingest-concurrency` + `--ingest-queue`), how many may be
+    /// still arriving; one more gets 429. A processing slot is taken only once a body is
+    /// complete, so a client that stalls mid-body holds one of these, never a slot. Bodies in
+    /// memory are at most (`--ingest-concurrency` + `--ingest-queue`) × `--max-body-bytes`.
+    #[arg(long, env = "COMMONFATE_INGEST_RECEIVING", default_value_t = 32)]
+    pub ingest_receiving: usize,
+
+    /// Seconds an upload body may send nothing before the server gives up on it (408).
+    #[arg(long, env = "COMMONFATE_BODY_IDLE_SECS", default_value_t = 10)]
+    pub body_idle_secs: u64,
+
     /// Bearer tokens of workers (upload, segment), comma separated. With no worker and no
     /// admin token configured, authentication is off (a warning is logged at start).
     #[arg(
@@ -178,6 +189,8 @@ impl ServerConfig {
             request_timeout_secs: 60,
             ingest_concurrency: 4,
             ingest_queue: 64,
+            ingest_receiving: 32,
+            body_idle_secs: 10,
             worker_tokens: Vec::new(),
             admin_tokens: Vec::new(),
             protect_reads: false,

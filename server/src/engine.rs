@@ -5,15 +5,21 @@
 //!   matmul executor uses `threads` threads inside it (2 on the target machine).
 //! - `queue` requests may wait; one more is refused at once ([`EngineError::Busy`], 429 with
 //!   `Retry-After`), so a burst never grows memory or latency without bound.
+//! - A request whose client gave up (disconnected, or the request timeout dropped it) or
+//!   whose deadline (the request timeout) passed while it waited is skipped, not computed:
+//!   a burst of abandoned requests costs the requests behind it nothing. Every request's work
+//!   is bounded before it is queued (`--max-segment-pixels`), so the wait of the last
+//!   request in a full queue is at most `queue` such requests (about 1 s each on 2 cores).
 //! - The served model sits behind a lock that the engine thread reads once per request: a swap
 //!   is a pointer exchange between two requests, and each answer names the version that
 //!   produced it. A model is only swapped in after [`LoadedModel::load`] validated it, so a
 //!   corrupt model never replaces a good one.
 
 use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
 use std::sync::mpsc::{Receiver, SyncSender, TrySendError, sync_channel};
 use std::sync::{Arc, RwLock};
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use commonfate_model::proposals::{ProposalEngine, ProposalOptions, ProposalSet};
 use commonfate_model::runtime::RuntimeOptions;
@@ -37,6 +43,10 @@ pub enum EngineError {
     /// The request was invalid for the model (options, empty image).
     #[error("{0}")]
     Invalid(String),
+    /// The request waited in the queue past its deadline (the request timeout) and was
+    /// skipped.
+    #[error("the request waited longer than the request timeout for the engine")]
+    Expired,
     /// The engine thread is gone (a bug) or the model failed at run time.
     #[error("inference failed: {0}")]
     Failed(String),
@@ -117,6 +127,7 @@ struct Job {
     image: RgbImage,
     options: ProposalOptions,
     queued: Instant,
+    deadline: Instant,
     reply: tokio::sync::oneshot::Sender<Result<Segmented, EngineError>>,
 }
 
@@ -138,7 +149,16 @@ pub struct Engine {
     tx: SyncSender<Job>,
     current: Arc<RwLock<Option<Arc<LoadedModel>>>>,
     queue: usize,
-    waiting: Arc<std::sync::atomic::AtomicUsize>,
+    timeout: Duration,
+    waiting: Arc<AtomicUsize>,
+    counts: Arc<Counts>,
+}
+
+/// What the engine thread did with the requests it took off the queue.
+#[derive(Debug, Default)]
+struct Counts {
+    computed: AtomicU64,
+    abandoned: AtomicU64,
 }
 
 impl std::fmt::Debug for Engine {
@@ -151,23 +171,37 @@ impl std::fmt::Debug for Engine {
 }
 
 impl Engine {
-    /// Starts the engine thread with room for `queue` waiting requests.
-    pub fn start(queue: usize) -> Engine {
+    /// Starts the engine thread with room for `queue` waiting requests; a request not started
+    /// within `timeout` of being queued is skipped.
+    pub fn start(queue: usize, timeout: Duration) -> Engine {
         let queue = queue.max(1);
         let (tx, rx) = sync_channel::<Job>(queue);
         let current: Arc<RwLock<Option<Arc<LoadedModel>>>> = Arc::new(RwLock::new(None));
-        let waiting = Arc::new(std::sync::atomic::AtomicUsize::new(0));
-        let (c, w) = (current.clone(), waiting.clone());
+        let waiting = Arc::new(AtomicUsize::new(0));
+        let counts = Arc::new(Counts::default());
+        let (c, w, n) = (current.clone(), waiting.clone(), counts.clone());
         std::thread::Builder::new()
             .name("commonfate-engine".into())
-            .spawn(move || run(rx, c, w))
+            .spawn(move || run(rx, c, w, n))
             .expect("spawning the engine thread");
         Engine {
             tx,
             current,
             queue,
+            timeout,
             waiting,
+            counts,
         }
+    }
+
+    /// Requests computed since start.
+    pub fn computed(&self) -> u64 {
+        self.counts.computed.load(Ordering::Relaxed)
+    }
+
+    /// Requests skipped since start because their client had gone or their deadline passed.
+    pub fn abandoned(&self) -> u64 {
+        self.counts.abandoned.load(Ordering::Relaxed)
     }
 
     /// The model being served.
@@ -203,26 +237,24 @@ impl Engine {
             return Err(EngineError::NoModel);
         }
         let (reply, rx) = tokio::sync::oneshot::channel();
+        let queued = Instant::now();
         let job = Job {
             image,
             options,
-            queued: Instant::now(),
+            queued,
+            deadline: queued + self.timeout,
             reply,
         };
-        let depth = self
-            .waiting
-            .fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        let depth = self.waiting.fetch_add(1, Ordering::Relaxed);
         metrics::gauge!("commonfate_segment_in_engine").set((depth + 1) as f64);
         match self.tx.try_send(job) {
             Ok(()) => {}
             Err(TrySendError::Full(_)) => {
-                self.waiting
-                    .fetch_sub(1, std::sync::atomic::Ordering::Relaxed);
+                self.waiting.fetch_sub(1, Ordering::Relaxed);
                 return Err(EngineError::Busy(self.queue));
             }
             Err(TrySendError::Disconnected(_)) => {
-                self.waiting
-                    .fetch_sub(1, std::sync::atomic::Ordering::Relaxed);
+                self.waiting.fetch_sub(1, Ordering::Relaxed);
                 return Err(EngineError::Failed("the engine thread has stopped".into()));
             }
         }
@@ -234,10 +266,21 @@ impl Engine {
 fn run(
     rx: Receiver<Job>,
     current: Arc<RwLock<Option<Arc<LoadedModel>>>>,
-    waiting: Arc<std::sync::atomic::AtomicUsize>,
+    waiting: Arc<AtomicUsize>,
+    counts: Arc<Counts>,
 ) {
     while let Ok(job) = rx.recv() {
         let queue_ms = job.queued.elapsed().as_secs_f64() * 1e3;
+        if job.reply.is_closed() || Instant::now() >= job.deadline {
+            // Nobody waits for this answer any more (client gone, or the request timeout
+            // already answered 408): computing it would only delay the requests behind it.
+            let depth = waiting.fetch_sub(1, Ordering::Relaxed);
+            metrics::gauge!("commonfate_segment_in_engine").set(depth.saturating_sub(1) as f64);
+            metrics::counter!("commonfate_segment_abandoned_total").increment(1);
+            counts.abandoned.fetch_add(1, Ordering::Relaxed);
+            let _ = job.reply.send(Err(EngineError::Expired));
+            continue;
+        }
         let model = current.read().unwrap_or_else(|p| p.into_inner()).clone();
         let result = match model {
             None => Err(EngineError::NoModel),
@@ -260,10 +303,11 @@ fn run(
                 }
             }
         };
-        let depth = waiting.fetch_sub(1, std::sync::atomic::Ordering::Relaxed);
+        counts.computed.fetch_add(1, Ordering::Relaxed);
+        let depth = waiting.fetch_sub(1, Ordering::Relaxed);
         metrics::gauge!("commonfate_segment_in_engine").set(depth.saturating_sub(1) as f64);
         metrics::histogram!("commonfate_segment_queue_seconds").record(queue_ms / 1e3);
-        // The client may have gone away; nothing to do then.
+        // The client may have gone away meanwhile; nothing to do then.
         let _ = job.reply.send(result);
     }
 }

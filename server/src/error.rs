@@ -11,14 +11,22 @@
 //! | `Unauthorized` | 401 | `unauthorized` (missing or unknown bearer token) |
 //! | `Forbidden` | 403 | `forbidden` (token lacks the role) |
 //! | `NotFound` | 404 | `not_found` |
+//! | `MethodNotAllowed` | 405 | `method_not_allowed` |
 //! | `Conflict` | 409 | `conflict` (idempotency key reused with different content) |
 //! | `Timeout` | 408 | `timeout` |
 //! | `PayloadTooLarge` | 413 | `payload_too_large` (body over the limit) |
+//! | `UriTooLong` | 414 | `uri_too_long` (request target over 8 KiB) |
 //! | `UnsupportedMediaType` | 415 | `unsupported_media_type` (not multipart, not PNG/JPEG) |
 //! | `Unprocessable` | 422 | `unprocessable` (well-formed but invalid: missing parts, bad image, sizes, pixels outside) |
 //! | `Overloaded` | 429 | `overloaded` (ingest queue full) |
 //! | `NotReady` | 503 | `not_ready` |
 //! | `Internal` | 500 | `internal` |
+//! | `InsufficientStorage` | 507 | `insufficient_storage` (the disk or database is full; nothing was stored) |
+//!
+//! An `Internal` error whose cause is a full disk (`ENOSPC`, SQLite's `SQLITE_FULL`) is
+//! answered as 507. Responses that axum, hyper's routing or tower layers produce themselves
+//! (an unknown method, a body-limit rejection, a timeout) are rewritten into the same JSON
+//! shape by [`crate::http`]'s middleware.
 
 use axum::Json;
 use axum::extract::multipart::MultipartError;
@@ -42,6 +50,9 @@ pub enum ApiError {
     /// 404.
     #[error("{0}")]
     NotFound(String),
+    /// 405: the route exists, not with this method.
+    #[error("{0}")]
+    MethodNotAllowed(String),
     /// 409: conflicts with stored state.
     #[error("{0}")]
     Conflict(String),
@@ -51,6 +62,9 @@ pub enum ApiError {
     /// 413: body over the configured limit.
     #[error("{0}")]
     PayloadTooLarge(String),
+    /// 414: request target too long.
+    #[error("{0}")]
+    UriTooLong(String),
     /// 415: wrong content type.
     #[error("{0}")]
     UnsupportedMediaType(String),
@@ -63,6 +77,9 @@ pub enum ApiError {
     /// 503: the service cannot answer yet.
     #[error("{0}")]
     NotReady(String),
+    /// 507: storage is full; nothing of the request was stored.
+    #[error("{0}")]
+    InsufficientStorage(String),
     /// 500: a bug or an I/O failure; the cause is logged, not returned.
     #[error("internal error: {0:#}")]
     Internal(#[from] anyhow::Error),
@@ -76,15 +93,20 @@ impl ApiError {
             ApiError::Unauthorized(_) => (StatusCode::UNAUTHORIZED, "unauthorized"),
             ApiError::Forbidden(_) => (StatusCode::FORBIDDEN, "forbidden"),
             ApiError::NotFound(_) => (StatusCode::NOT_FOUND, "not_found"),
+            ApiError::MethodNotAllowed(_) => (StatusCode::METHOD_NOT_ALLOWED, "method_not_allowed"),
             ApiError::Conflict(_) => (StatusCode::CONFLICT, "conflict"),
             ApiError::Timeout(_) => (StatusCode::REQUEST_TIMEOUT, "timeout"),
             ApiError::PayloadTooLarge(_) => (StatusCode::PAYLOAD_TOO_LARGE, "payload_too_large"),
+            ApiError::UriTooLong(_) => (StatusCode::URI_TOO_LONG, "uri_too_long"),
             ApiError::UnsupportedMediaType(_) => {
                 (StatusCode::UNSUPPORTED_MEDIA_TYPE, "unsupported_media_type")
             }
             ApiError::Unprocessable(_) => (StatusCode::UNPROCESSABLE_ENTITY, "unprocessable"),
             ApiError::Overloaded(_) => (StatusCode::TOO_MANY_REQUESTS, "overloaded"),
             ApiError::NotReady(_) => (StatusCode::SERVICE_UNAVAILABLE, "not_ready"),
+            ApiError::InsufficientStorage(_) => {
+                (StatusCode::INSUFFICIENT_STORAGE, "insufficient_storage")
+            }
             ApiError::Internal(_) => (StatusCode::INTERNAL_SERVER_ERROR, "internal"),
         }
     }
@@ -97,23 +119,53 @@ impl ApiError {
             StatusCode::UNAUTHORIZED => ApiError::Unauthorized(m),
             StatusCode::FORBIDDEN => ApiError::Forbidden(m),
             StatusCode::NOT_FOUND => ApiError::NotFound(m),
+            StatusCode::METHOD_NOT_ALLOWED => ApiError::MethodNotAllowed(m),
             StatusCode::CONFLICT => ApiError::Conflict(m),
             StatusCode::REQUEST_TIMEOUT => ApiError::Timeout(m),
             StatusCode::PAYLOAD_TOO_LARGE => ApiError::PayloadTooLarge(m),
+            StatusCode::URI_TOO_LONG => ApiError::UriTooLong(m),
             StatusCode::UNSUPPORTED_MEDIA_TYPE => ApiError::UnsupportedMediaType(m),
             StatusCode::UNPROCESSABLE_ENTITY => ApiError::Unprocessable(m),
             StatusCode::TOO_MANY_REQUESTS => ApiError::Overloaded(m),
             StatusCode::SERVICE_UNAVAILABLE => ApiError::NotReady(m),
+            StatusCode::INSUFFICIENT_STORAGE => ApiError::InsufficientStorage(m),
             _ if status.is_client_error() => ApiError::BadRequest(m),
             _ => ApiError::Internal(anyhow::anyhow!(m)),
         }
     }
 }
 
+/// Whether `e` was caused by a full disk: an `ENOSPC` I/O error or SQLite's `SQLITE_FULL`
+/// anywhere in its chain.
+pub fn storage_full(e: &anyhow::Error) -> bool {
+    e.chain().any(|cause| {
+        if let Some(io) = cause.downcast_ref::<std::io::Error>() {
+            return io.kind() == std::io::ErrorKind::StorageFull || io.raw_os_error() == Some(28);
+        }
+        if let Some(sqlx::Error::Database(db)) = cause.downcast_ref::<sqlx::Error>() {
+            // SQLITE_FULL is 13; extended codes keep it in the low byte.
+            return db
+                .code()
+                .and_then(|c| c.parse::<i64>().ok())
+                .is_some_and(|c| c & 0xff == 13);
+        }
+        false
+    })
+}
+
 impl IntoResponse for ApiError {
     fn into_response(self) -> Response {
-        let (status, code) = self.status_code();
-        let message = match &self {
+        let this = match self {
+            ApiError::Internal(e) if storage_full(&e) => {
+                tracing::error!(error = ?e, "storage full");
+                ApiError::InsufficientStorage(
+                    "the server's storage is full; nothing was stored, retry later".into(),
+                )
+            }
+            other => other,
+        };
+        let (status, code) = this.status_code();
+        let message = match &this {
             ApiError::Internal(e) => {
                 tracing::error!(error = ?e, "internal error");
                 "internal server error".to_string()
@@ -121,7 +173,10 @@ impl IntoResponse for ApiError {
             other => other.to_string(),
         };
         let mut resp = (status, Json(wire::ApiError::new(code, message))).into_response();
-        if status == StatusCode::TOO_MANY_REQUESTS || status == StatusCode::SERVICE_UNAVAILABLE {
+        if status == StatusCode::TOO_MANY_REQUESTS
+            || status == StatusCode::SERVICE_UNAVAILABLE
+            || status == StatusCode::INSUFFICIENT_STORAGE
+        {
             // Both are transient: a worker waits this long (seconds) and retries.
             resp.headers_mut()
                 .insert(header::RETRY_AFTER, header::HeaderValue::from_static("1"));
@@ -154,10 +209,28 @@ impl From<PathRejection> for ApiError {
     }
 }
 
+impl From<axum::extract::multipart::MultipartRejection> for ApiError {
+    fn from(r: axum::extract::multipart::MultipartRejection) -> Self {
+        if r.status() == StatusCode::BAD_REQUEST {
+            // A missing or non-multipart Content-Type, or one without a boundary.
+            ApiError::UnsupportedMediaType(r.body_text())
+        } else {
+            ApiError::from_status(r.status(), r.body_text())
+        }
+    }
+}
+
 impl From<MultipartError> for ApiError {
     fn from(e: MultipartError) -> Self {
-        // The multipart reader reports the body limit as 413 and framing errors as 400.
-        ApiError::from_status(e.status(), e.body_text())
+        // The multipart reader reports the body limit as 413 and framing errors as 400; a
+        // body that could not be read at all (the client's connection broke mid-upload) it
+        // reports as 500, but that is the client's failure, not the server's.
+        let status = e.status();
+        if status.is_server_error() {
+            ApiError::BadRequest(format!("the request body ended early: {}", e.body_text()))
+        } else {
+            ApiError::from_status(status, e.body_text())
+        }
     }
 }
 
@@ -175,6 +248,7 @@ impl From<crate::engine::EngineError> for ApiError {
             E::NoModel => ApiError::NotReady(m),
             E::Busy(_) => ApiError::Overloaded(m),
             E::Invalid(_) => ApiError::Unprocessable(m),
+            E::Expired => ApiError::Timeout(m),
             E::Failed(_) => ApiError::Internal(anyhow::anyhow!(m)),
         }
     }
@@ -203,6 +277,7 @@ impl From<crate::ingest::IngestError> for ApiError {
             | E::UnknownPart(_)
             | E::InvalidImage { .. }
             | E::ImageTooLarge { .. }
+            | E::ImageTooSmall { .. }
             | E::SizeMismatch { .. }
             | E::PixelOutside { .. } => ApiError::Unprocessable(m),
         }
@@ -220,13 +295,16 @@ mod tests {
             ApiError::Unauthorized(String::new()),
             ApiError::Forbidden(String::new()),
             ApiError::NotFound(String::new()),
+            ApiError::MethodNotAllowed(String::new()),
             ApiError::Conflict(String::new()),
             ApiError::Timeout(String::new()),
             ApiError::PayloadTooLarge(String::new()),
+            ApiError::UriTooLong(String::new()),
             ApiError::UnsupportedMediaType(String::new()),
             ApiError::Unprocessable(String::new()),
             ApiError::Overloaded(String::new()),
             ApiError::NotReady(String::new()),
+            ApiError::InsufficientStorage(String::new()),
         ];
         for e in all {
             let (status, code) = e.status_code();
@@ -239,5 +317,22 @@ mod tests {
                 .0,
             StatusCode::INTERNAL_SERVER_ERROR
         );
+    }
+
+    #[test]
+    fn a_full_disk_is_507_with_retry_after_and_other_failures_stay_500() {
+        let full = crate::store::StoreError::Blob(crate::store::BlobError::Io {
+            path: "/data/blobs/x".into(),
+            source: std::io::Error::from_raw_os_error(28),
+        });
+        let r = ApiError::from(full).into_response();
+        assert_eq!(r.status(), StatusCode::INSUFFICIENT_STORAGE);
+        assert_eq!(r.headers()[header::RETRY_AFTER], "1");
+        let other = crate::store::StoreError::Blob(crate::store::BlobError::Io {
+            path: "/data/blobs/x".into(),
+            source: std::io::Error::from_raw_os_error(13),
+        });
+        let r = ApiError::from(other).into_response();
+        assert_eq!(r.status(), StatusCode::INTERNAL_SERVER_ERROR);
     }
 }

@@ -24,6 +24,10 @@ use crate::store::{NewInteraction, NewLabel, NewView, sha256_hex};
 /// The three images of a camera, in capture order.
 pub const STAGES: [&str; 3] = ["before", "lifted", "after"];
 
+/// Smallest width and height of an interaction image: 32×32 is about the 1000-pixel
+/// minimum of a moved object (`LabelConfig::min_area`'s default).
+pub const MIN_IMAGE_SIDE: u32 = 32;
+
 /// Limits on uploads.
 #[derive(Debug, Clone)]
 pub struct IngestLimits {
@@ -76,6 +80,19 @@ pub enum IngestError {
         part: String,
         /// Decoder message.
         message: String,
+    },
+    /// An image with a side under [`MIN_IMAGE_SIDE`], refused before decoding (422): it
+    /// cannot hold an object the labeler would accept.
+    #[error("part {part:?}: {width}x{height} is under the minimum of {min}x{min} pixels")]
+    ImageTooSmall {
+        /// The part.
+        part: String,
+        /// Declared width.
+        width: u32,
+        /// Declared height.
+        height: u32,
+        /// The minimum side.
+        min: u32,
     },
     /// An image over the pixel budget, refused before decoding (422).
     #[error("part {part:?}: {width}x{height} exceeds the limit of {limit} pixels")]
@@ -351,6 +368,14 @@ fn decode(p: &ImagePart, limits: &IngestLimits) -> Result<RgbImage, IngestError>
     let (width, height) = ImageReader::with_format(Cursor::new(&p.bytes[..]), p.format)
         .into_dimensions()
         .map_err(invalid)?;
+    if width < MIN_IMAGE_SIDE || height < MIN_IMAGE_SIDE {
+        return Err(IngestError::ImageTooSmall {
+            part: p.name.clone(),
+            width,
+            height,
+            min: MIN_IMAGE_SIDE,
+        });
+    }
     if u64::from(width) * u64::from(height) > limits.max_image_pixels {
         return Err(IngestError::ImageTooLarge {
             part: p.name.clone(),
@@ -434,4 +459,78 @@ pub fn encode_png(data: &[u8], w: u32, h: u32, color: image::ExtendedColorType) 
         .write_image(data, w, h, color)
         .expect("encoding into a Vec cannot fail for a correctly sized buffer; this is a bug");
     out
+}
+
+#[cfg(test)]
+mod fuzz {
+    use super::*;
+    use crate::synth::{SynthInteraction, png};
+    use proptest::prelude::*;
+
+    /// A JSON value of the kinds a hostile client sends.
+    fn hostile_value(k: u8) -> serde_json::Value {
+        use serde_json::json;
+        match k % 9 {
+            0 => json!(null),
+            1 => json!(-1),
+            2 => json!(1e300),
+            3 => json!("x"),
+            4 => json!([]),
+            5 => json!({}),
+            6 => json!("é".repeat(5000)),
+            7 => json!(u64::MAX),
+            _ => json!([[1.0, 2.0], [f64::MAX, 0.0]]),
+        }
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(40))]
+        /// Fuzz of the multipart/meta parser and the labeler behind it: a valid upload with
+        /// one hostile change (a meta field set to a strange value, the meta or an image
+        /// replaced by random bytes, a truncated or odd-sized image, a part dropped or
+        /// renamed) is either accepted or refused with a client error: never a panic,
+        /// never a 5xx.
+        #[test]
+        fn hostile_uploads_are_accepted_or_refused_with_a_4xx(
+            seed in 0u64..1000, change in 0u8..6, field in 0usize..16, k in any::<u8>(),
+            junk in proptest::collection::vec(any::<u8>(), 0..200), side in 1u32..80,
+        ) {
+            let s = SynthInteraction::generate(seed, 2, 128, 96);
+            let mut parts: Vec<Part> = s.parts().into_iter().map(|(name, ct, bytes)| Part {
+                name, content_type: ct.map(str::to_string), bytes: Bytes::from(bytes),
+            }).collect();
+            let pick = 1 + field % (parts.len() - 1);
+            match change {
+                0 => {
+                    let mut meta = serde_json::to_value(&s.meta).unwrap();
+                    let obj = meta.as_object_mut().unwrap();
+                    let keys: Vec<String> = obj.keys().cloned().collect();
+                    let key = keys[field % keys.len()].clone();
+                    obj.insert(key, hostile_value(k));
+                    parts[0].bytes = Bytes::from(serde_json::to_vec(&meta).unwrap());
+                }
+                1 => parts[0].bytes = Bytes::from(junk),
+                2 => parts[pick].bytes = Bytes::from(junk),
+                3 => {
+                    let b = parts[pick].bytes.clone();
+                    parts[pick].bytes = b.slice(..b.len() * usize::from(k) / 256);
+                }
+                4 => parts[pick].bytes = Bytes::from(png(&image::RgbImage::new(side, side))),
+                _ => {
+                    if k % 2 == 0 {
+                        parts.remove(pick);
+                    } else {
+                        parts[pick].name = format!("lifted.{}", k);
+                    }
+                }
+            }
+            let limits = IngestLimits::default();
+            let result = Parsed::parse(parts, &limits)
+                .and_then(|p| p.label(&limits, &LabelConfig::default()));
+            if let Err(e) = result {
+                let status = crate::error::ApiError::from(e).status_code().0;
+                prop_assert!(status.is_client_error(), "{status}");
+            }
+        }
+    }
 }

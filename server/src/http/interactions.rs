@@ -2,7 +2,7 @@
 //! and per-camera images, masks and overlays as PNG.
 
 use std::sync::atomic::Ordering;
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use axum::Json;
 use axum::Router;
@@ -115,16 +115,10 @@ async fn upload(
     state: &AppState,
     multipart: Result<Multipart, axum::extract::multipart::MultipartRejection>,
 ) -> Result<(StatusCode, InteractionRecord), ApiError> {
-    let mut multipart = multipart.map_err(|r| {
-        if r.status() == StatusCode::BAD_REQUEST {
-            // Missing or non-multipart Content-Type.
-            ApiError::UnsupportedMediaType(r.body_text())
-        } else {
-            ApiError::from_status(r.status(), r.body_text())
-        }
-    })?;
-    // Admission: at most `ingest_concurrency` in progress and `ingest_queue` waiting; beyond
-    // that, 429 rather than a queue that grows without bound.
+    let mut multipart = multipart?;
+    // Admission: at most `ingest_queue + ingest_concurrency` uploads in the server at once
+    // (arriving, waiting or in progress); beyond that, 429 rather than a queue that grows
+    // without bound.
     let waiting = state.ingest_waiting.fetch_add(1, Ordering::SeqCst);
     let _ticket = QueueTicket(&state.ingest_waiting);
     if waiting >= state.config.ingest_queue + state.config.ingest_concurrency {
@@ -132,26 +126,53 @@ async fn upload(
             "too many uploads in progress, retry later".into(),
         ));
     }
+    // The body next: a client that stalls mid-body holds a receiving place (at most
+    // `ingest_receiving` of them, and never longer than `body_idle_secs` without a byte),
+    // not one of the processing slots every other robot needs.
+    let receiving = state.ingest_receiving.fetch_add(1, Ordering::SeqCst);
+    let receive_ticket = QueueTicket(&state.ingest_receiving);
+    if receiving >= state.config.ingest_receiving {
+        return Err(ApiError::Overloaded(
+            "too many uploads arriving at once, retry later".into(),
+        ));
+    }
+    let idle = Duration::from_secs(state.config.body_idle_secs.max(1));
+    let stalled = || {
+        ApiError::Timeout(format!(
+            "the upload body sent nothing for {} s",
+            idle.as_secs()
+        ))
+    };
+    let mut parts = Vec::new();
+    while let Some(mut field) = tokio::time::timeout(idle, multipart.next_field())
+        .await
+        .map_err(|_| stalled())??
+    {
+        let name = field
+            .name()
+            .ok_or_else(|| ApiError::BadRequest("multipart part without a name".into()))?
+            .to_string();
+        let content_type = field.content_type().map(str::to_string);
+        let mut bytes = Vec::new();
+        while let Some(chunk) = tokio::time::timeout(idle, field.chunk())
+            .await
+            .map_err(|_| stalled())??
+        {
+            bytes.extend_from_slice(&chunk);
+        }
+        parts.push(Part {
+            name,
+            content_type,
+            bytes: Bytes::from(bytes),
+        });
+    }
+    drop(receive_ticket);
     let _permit = state
         .ingest_slots
         .acquire()
         .await
         .map_err(|_| ApiError::NotReady("shutting down".into()))?;
 
-    let mut parts = Vec::new();
-    while let Some(field) = multipart.next_field().await? {
-        let name = field
-            .name()
-            .ok_or_else(|| ApiError::BadRequest("multipart part without a name".into()))?
-            .to_string();
-        let content_type = field.content_type().map(str::to_string);
-        let bytes: Bytes = field.bytes().await?;
-        parts.push(Part {
-            name,
-            content_type,
-            bytes,
-        });
-    }
     let limits = state.limits.clone();
     let parsed = blocking(move || Parsed::parse(parts, &limits)).await??;
     let span = tracing::Span::current();

@@ -1,5 +1,6 @@
 //! The HTTP layer: shared state, one router per resource merged here, and the middleware
-//! stack (tracing, request metrics, timeout, body limit, panic catcher, JSON 404/405).
+//! stack (JSON errors for every status, tracing with secrets redacted, request metrics,
+//! timeout, body limit, panic catcher).
 
 pub mod auth;
 pub mod dashboard;
@@ -51,8 +52,10 @@ pub struct AppState {
     pub auth: Arc<auth::Auth>,
     /// Processing slots for uploads.
     pub ingest_slots: Arc<tokio::sync::Semaphore>,
-    /// Uploads admitted (processing or waiting).
+    /// Uploads admitted (processing or waiting for a slot), bodies complete.
     pub ingest_waiting: Arc<AtomicUsize>,
+    /// Uploads whose bodies are arriving.
+    pub ingest_receiving: Arc<AtomicUsize>,
     /// Prometheus registry handle.
     pub metrics: PrometheusHandle,
     /// The inference engine (its own thread).
@@ -66,7 +69,10 @@ pub struct AppState {
 impl AppState {
     /// State over an open store.
     pub fn new(store: Store, config: ServerConfig, label_config: LabelConfig) -> AppState {
-        let engine = crate::engine::Engine::start(config.segment_queue);
+        let engine = crate::engine::Engine::start(
+            config.segment_queue,
+            Duration::from_secs(config.request_timeout_secs.max(1)),
+        );
         let registry = crate::models::Registry::new(
             store.clone(),
             engine.clone(),
@@ -91,6 +97,7 @@ impl AppState {
                 config.ingest_concurrency.max(1),
             )),
             ingest_waiting: Arc::new(AtomicUsize::new(0)),
+            ingest_receiving: Arc::new(AtomicUsize::new(0)),
             limits,
             label_config: Arc::new(label_config),
             metrics: crate::telemetry::metrics_handle(),
@@ -221,10 +228,74 @@ async fn not_found() -> ApiError {
     ApiError::NotFound("no such route".into())
 }
 
-async fn method_not_allowed() -> Response {
-    let mut r = ApiError::BadRequest("method not allowed on this route".into()).into_response();
-    *r.status_mut() = axum::http::StatusCode::METHOD_NOT_ALLOWED;
-    r
+async fn method_not_allowed() -> ApiError {
+    ApiError::MethodNotAllowed("method not allowed on this route".into())
+}
+
+/// Longest request target (path and query) served; longer ones get a JSON 414.
+pub const MAX_URI_BYTES: usize = 8 * 1024;
+
+/// Query parameters whose values never reach the logs (matched as substrings of the
+/// lower-cased name).
+const SECRET_PARAMS: [&str; 6] = ["token", "key", "secret", "password", "auth", "signature"];
+
+/// `uri` as logged: the values of token-like query parameters replaced by `REDACTED`.
+pub fn redacted(uri: &axum::http::Uri) -> String {
+    let Some(query) = uri.query() else {
+        return uri.path().to_string();
+    };
+    let pairs: Vec<String> = query
+        .split('&')
+        .map(|pair| {
+            let (name, value) = pair.split_once('=').unwrap_or((pair, ""));
+            let lower = name.to_ascii_lowercase();
+            if !value.is_empty() && SECRET_PARAMS.iter().any(|p| lower.contains(p)) {
+                format!("{name}=REDACTED")
+            } else {
+                pair.to_string()
+            }
+        })
+        .collect();
+    format!("{}?{}", uri.path(), pairs.join("&"))
+}
+
+/// Every error leaves as `{"error":{"code","message"}}`: too-long targets are refused here
+/// (hyper's own limit is far higher and answers with an empty body), and error responses
+/// that axum's extractors or tower layers produced as plain text are rewritten (their text
+/// becomes the message, their status and headers stay).
+async fn json_errors(req: Request, next: Next) -> Response {
+    let target = req.uri().path_and_query().map_or(0, |p| p.as_str().len());
+    if target > MAX_URI_BYTES {
+        return ApiError::UriTooLong(format!(
+            "the request target is {target} bytes, over the limit of {MAX_URI_BYTES}"
+        ))
+        .into_response();
+    }
+    let resp = next.run(req).await;
+    let status = resp.status();
+    let is_json = resp
+        .headers()
+        .get(axum::http::header::CONTENT_TYPE)
+        .and_then(|v| v.to_str().ok())
+        .is_some_and(|v| v.starts_with("application/json"));
+    if !(status.is_client_error() || status.is_server_error()) || is_json {
+        return resp;
+    }
+    let (mut parts, body) = resp.into_parts();
+    let text = axum::body::to_bytes(body, 4096)
+        .await
+        .ok()
+        .map(|b| String::from_utf8_lossy(&b).trim().to_string())
+        .filter(|t| !t.is_empty())
+        .unwrap_or_else(|| status.canonical_reason().unwrap_or("error").to_string());
+    let fresh = ApiError::from_status(status, text).into_response();
+    let (fresh_parts, fresh_body) = fresh.into_parts();
+    parts.headers.remove(axum::http::header::CONTENT_LENGTH);
+    for (name, value) in &fresh_parts.headers {
+        parts.headers.insert(name, value.clone());
+    }
+    parts.status = fresh_parts.status;
+    Response::from_parts(parts, fresh_body)
 }
 
 fn panic_response(_: Box<dyn std::any::Any + Send + 'static>) -> Response {
@@ -248,8 +319,12 @@ pub fn router(state: AppState) -> Router {
         .layer(DefaultBodyLimit::max(body_limit))
         .layer(
             ServiceBuilder::new()
+                .layer(axum::middleware::from_fn(json_errors))
                 .layer(CatchPanicLayer::custom(panic_response))
-                .layer(TraceLayer::new_for_http())
+                .layer(TraceLayer::new_for_http().make_span_with(|req: &Request| {
+                    tracing::debug_span!("request", method = %req.method(),
+                        uri = %redacted(req.uri()), version = ?req.version())
+                }))
                 .layer(axum::middleware::from_fn(track_metrics))
                 .layer(HandleErrorLayer::new(|_: tower::BoxError| async {
                     ApiError::Timeout("request took too long".into())

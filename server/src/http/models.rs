@@ -143,15 +143,18 @@ pub struct UploadQuery {
     request_body(content = Vec<u8>, content_type = "multipart/form-data"),
     responses((status = 201, body = ModelVersion), (status = 400, body = ErrorDoc),
         (status = 401, body = ErrorDoc), (status = 403, body = ErrorDoc),
-        (status = 413, body = ErrorDoc), (status = 422, body = ErrorDoc)),
+        (status = 408, body = ErrorDoc), (status = 413, body = ErrorDoc),
+        (status = 415, body = ErrorDoc), (status = 422, body = ErrorDoc),
+        (status = 507, body = ErrorDoc)),
     security(("bearer" = [])))]
 pub async fn upload_model(
     _a: AdminAccess,
     State(state): State<AppState>,
     query: Result<Query<UploadQuery>, axum::extract::rejection::QueryRejection>,
-    mut form: Multipart,
+    form: Result<Multipart, axum::extract::multipart::MultipartRejection>,
 ) -> Result<(StatusCode, Json<ModelVersion>), ApiError> {
     let Query(q) = query?;
+    let mut form = form?;
     let staging = state.config.data.join("models").join(format!(
         ".upload-{}-{}",
         std::process::id(),
@@ -226,8 +229,10 @@ impl Drop for RemoveOnDrop {
 /// requests. 422 when it does not load; the previous version keeps serving.
 #[utoipa::path(post, path = "/models/{id}/activate", tag = "models",
     params(("id" = String, Path, description = "v<N> or N")),
-    responses((status = 200, body = ModelVersion), (status = 401, body = ErrorDoc),
-        (status = 403, body = ErrorDoc), (status = 404, body = ErrorDoc), (status = 422, body = ErrorDoc)),
+    responses((status = 200, body = ModelVersion), (status = 400, body = ErrorDoc),
+        (status = 401, body = ErrorDoc), (status = 403, body = ErrorDoc),
+        (status = 404, body = ErrorDoc), (status = 408, body = ErrorDoc),
+        (status = 422, body = ErrorDoc)),
     security(("bearer" = [])))]
 pub async fn activate_model(
     _a: AdminAccess,

@@ -785,3 +785,74 @@ async fn dashboard_lists_interactions_models_and_runs() {
     assert_eq!(s, StatusCode::OK);
     assert_eq!(h.get(header::CONTENT_TYPE).unwrap(), "image/png");
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn requests_whose_clients_gave_up_are_not_computed() {
+    let (app, _m) = with_model(|_| {}).await;
+    let app = Arc::new(app);
+    let engine = app.state.engine.clone();
+    let before = (engine.computed(), engine.abandoned());
+    // A long request occupies the engine...
+    let big = scene_png(2000, 1500);
+    let long = {
+        let app = app.clone();
+        tokio::spawn(async move {
+            let t = std::time::Instant::now();
+            let (s, _, _) = segment(&app, "", "image/png", big).await;
+            (s, t.elapsed())
+        })
+    };
+    tokio::time::sleep(std::time::Duration::from_millis(50)).await;
+    // ...while five clients queue behind it and give up after 100 ms.
+    let img = scene_png(430, 350);
+    let mut quitters = Vec::new();
+    for _ in 0..5 {
+        let (app, img) = (app.clone(), img.clone());
+        quitters.push(tokio::spawn(async move {
+            tokio::time::timeout(
+                std::time::Duration::from_millis(100),
+                segment(&app, "", "image/png", img),
+            )
+            .await
+            .is_err()
+        }));
+    }
+    let mut gave_up = 0;
+    for q in quitters {
+        gave_up += u64::from(q.await.unwrap());
+    }
+    let (status, took) = long.await.unwrap();
+    assert_eq!(status, StatusCode::OK);
+    // The next request is answered, and only it and the long one were computed.
+    let (s, _, _) = segment(&app, "", "image/png", img).await;
+    assert_eq!(s, StatusCode::OK);
+    let computed = engine.computed() - before.0;
+    let abandoned = engine.abandoned() - before.1;
+    assert_eq!(
+        computed + abandoned,
+        7,
+        "{computed} computed, {abandoned} abandoned"
+    );
+    eprintln!("long request {took:?}: {computed} computed, {abandoned} abandoned");
+    if took > std::time::Duration::from_millis(250) {
+        assert_eq!(gave_up, 5);
+        assert_eq!(abandoned, 5, "the long request took {took:?}");
+    }
+}
+
+#[tokio::test]
+async fn requests_past_their_deadline_are_skipped() {
+    let (app, _m) = with_model(|_| {}).await;
+    let model = app.state.engine.active().unwrap();
+    let engine = crate::engine::Engine::start(4, std::time::Duration::ZERO);
+    engine.swap(model);
+    let img = crate::engine::probe_image(64, 48);
+    let r = engine
+        .segment(img, commonfate_model::proposals::ProposalOptions::default())
+        .await;
+    assert!(
+        matches!(r, Err(crate::engine::EngineError::Expired)),
+        "{r:?}"
+    );
+    assert_eq!((engine.computed(), engine.abandoned()), (0, 1));
+}

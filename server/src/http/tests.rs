@@ -565,3 +565,172 @@ async fn metrics_and_openapi() {
     }
     assert!(doc["components"]["securitySchemes"]["bearer"].is_object());
 }
+
+/// Serves `app` on a loopback port it keeps bound (no bind-drop-rebind race).
+async fn serve(app: &TestApp) -> std::net::SocketAddr {
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let addr = listener.local_addr().unwrap();
+    let router = app.router();
+    tokio::spawn(async move { axum::serve(listener, router).await });
+    addr
+}
+
+/// Writes the head of an upload and `sent` bytes of its `body` on a new connection.
+async fn start_upload(
+    addr: std::net::SocketAddr,
+    body: &[u8],
+    sent: usize,
+) -> tokio::net::TcpStream {
+    use tokio::io::AsyncWriteExt;
+    let mut conn = tokio::net::TcpStream::connect(addr).await.unwrap();
+    let head = format!(
+        "POST /interactions HTTP/1.1\r\nhost: test\r\nconnection: close\r\n\
+         content-type: multipart/form-data; boundary={BOUNDARY}\r\ncontent-length: {}\r\n\r\n",
+        body.len()
+    );
+    conn.write_all(head.as_bytes()).await.unwrap();
+    conn.write_all(&body[..sent]).await.unwrap();
+    conn
+}
+
+/// Reads a whole `connection: close` response: its status and JSON body.
+async fn read_response(mut conn: tokio::net::TcpStream) -> (u16, Value) {
+    use tokio::io::AsyncReadExt;
+    let mut raw = Vec::new();
+    conn.read_to_end(&mut raw).await.unwrap();
+    let text = String::from_utf8_lossy(&raw);
+    let status = text[9..12].parse().unwrap();
+    let body = text.split_once("\r\n\r\n").map_or("", |(_, b)| b);
+    (status, serde_json::from_str(body).unwrap_or(Value::Null))
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn stalled_uploads_hold_no_processing_slot_and_time_out() {
+    let app = TestApp::new(|c| {
+        c.ingest_concurrency = 2;
+        c.ingest_queue = 8;
+        c.body_idle_secs = 2;
+    })
+    .await;
+    let addr = serve(&app).await;
+    let body = multipart_body(&synth(1).parts(), BOUNDARY);
+    // Twice as many stalled clients as processing slots: headers and half the body, then
+    // nothing.
+    let mut stalled = Vec::new();
+    for _ in 0..4 {
+        stalled.push(start_upload(addr, &body, body.len() / 2).await);
+    }
+    tokio::time::sleep(std::time::Duration::from_millis(300)).await;
+    let started = std::time::Instant::now();
+    let good = multipart_body(&synth(2).parts(), BOUNDARY);
+    let (status, rec) = read_response(start_upload(addr, &good, good.len()).await).await;
+    let waited = started.elapsed();
+    assert_eq!(status, 201, "{rec}");
+    assert!(
+        waited < std::time::Duration::from_millis(1500),
+        "a complete upload waited {waited:?} behind stalled ones"
+    );
+    // Each stalled upload is given up after the body's idle time, with the JSON error.
+    for conn in stalled {
+        let (status, err) = read_response(conn).await;
+        assert_eq!((status, error_code(&err)), (408, "timeout"), "{err}");
+    }
+    assert!(started.elapsed() < std::time::Duration::from_secs(10));
+    assert_eq!(app.state.store.count_interactions().await.unwrap(), 1);
+    assert_eq!(
+        app.state
+            .ingest_receiving
+            .load(std::sync::atomic::Ordering::SeqCst),
+        0
+    );
+}
+
+#[tokio::test]
+async fn every_error_status_is_the_json_shape() {
+    let app = TestApp::new(|c| c.max_body_bytes = 10_000).await;
+    let json = |h: &header::HeaderMap| {
+        h.get(header::CONTENT_TYPE)
+            .and_then(|v| v.to_str().ok())
+            .is_some_and(|v| v.starts_with("application/json"))
+    };
+    let long = format!("/interactions?cursor={}", "a".repeat(9000));
+    let cases: Vec<(Request<Body>, StatusCode, &str)> = vec![
+        (
+            Request::put("/healthz").body(Body::empty()).unwrap(),
+            StatusCode::METHOD_NOT_ALLOWED,
+            "method_not_allowed",
+        ),
+        (
+            Request::get(long.as_str()).body(Body::empty()).unwrap(),
+            StatusCode::URI_TOO_LONG,
+            "uri_too_long",
+        ),
+        (
+            Request::post("/models")
+                .header(header::CONTENT_TYPE, "text/plain")
+                .body(Body::from("x"))
+                .unwrap(),
+            StatusCode::UNSUPPORTED_MEDIA_TYPE,
+            "unsupported_media_type",
+        ),
+        (
+            Request::post("/segment")
+                .header(header::CONTENT_TYPE, "image/png")
+                .body(Body::from(vec![0u8; 20_000]))
+                .unwrap(),
+            StatusCode::PAYLOAD_TOO_LARGE,
+            "payload_too_large",
+        ),
+    ];
+    for (req, want, code) in cases {
+        let what = format!(
+            "{} {}",
+            req.method(),
+            &req.uri().to_string()[..20.min(req.uri().to_string().len())]
+        );
+        let (st, body, headers) = app.send(req).await;
+        assert_eq!(st, want, "{what}: {}", String::from_utf8_lossy(&body));
+        assert!(json(&headers), "{what}: {headers:?}");
+        let v: Value = serde_json::from_slice(&body).unwrap();
+        assert_eq!(error_code(&v), code, "{what}");
+    }
+}
+
+#[tokio::test]
+async fn tiny_images_are_refused_and_nothing_is_stored() {
+    let app = TestApp::new(|_| {}).await;
+    let mut parts = synth(3).parts();
+    let small = png(&image::RgbImage::new(16, 16));
+    for p in parts.iter_mut().filter(|p| p.0 != "meta") {
+        p.2 = small.clone();
+    }
+    let (st, body) = app.post_parts(&parts, None).await;
+    assert_eq!(
+        (st, error_code(&body)),
+        (StatusCode::UNPROCESSABLE_ENTITY, "unprocessable"),
+        "{body}"
+    );
+    assert!(
+        body["error"]["message"]
+            .as_str()
+            .unwrap()
+            .contains("minimum")
+    );
+    assert_eq!(app.state.store.count_interactions().await.unwrap(), 0);
+}
+
+#[test]
+fn token_like_query_parameters_are_redacted_in_logs() {
+    let uri: axum::http::Uri = "/models/3/onnx?access_token=s3cr3t&limit=5&api_key=k&x"
+        .parse()
+        .unwrap();
+    let logged = crate::http::redacted(&uri);
+    assert_eq!(
+        logged,
+        "/models/3/onnx?access_token=REDACTED&limit=5&api_key=REDACTED&x"
+    );
+    assert_eq!(
+        crate::http::redacted(&"/healthz".parse().unwrap()),
+        "/healthz"
+    );
+}

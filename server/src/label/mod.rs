@@ -711,4 +711,35 @@ mod tests {
         assert!(a.validate().is_ok());
         assert!(LabelConfig { window: 4, ..a }.validate().is_err());
     }
+
+    proptest::proptest! {
+        #![proptest_config(proptest::prelude::ProptestConfig::with_cases(48))]
+        /// Fuzz: any pair of small images (random pixels, sparse edits or none) and any
+        /// point inside gives a labelled example, never a panic, with a full-image mask whose
+        /// area is counted right and a window inside the image.
+        #[test]
+        fn any_images_and_point_label_without_panicking(
+            w in 1u32..72, h in 1u32..72, seed in proptest::num::u64::ANY,
+            edits in 0usize..400, fx in 0.0f64..1.0, fy in 0.0f64..1.0,
+            window in 16u32..128,
+        ) {
+            let mut rng = ChaCha8Rng::seed_from_u64(seed);
+            let a = RgbImage::from_fn(w, h, |_, _| Rgb([rng.random(), rng.random(), rng.random()]));
+            let mut b = a.clone();
+            for _ in 0..edits {
+                let (x, y) = (rng.random_range(0..w), rng.random_range(0..h));
+                b.put_pixel(x, y, Rgb([rng.random(), rng.random(), rng.random()]));
+            }
+            let cfg = LabelConfig { window, ..LabelConfig::default() };
+            let point = [fx * f64::from(w), fy * f64::from(h)];
+            let e = label_pair(&a, &b, point, ExampleKind::Pick, &cfg);
+            proptest::prop_assert_eq!((e.mask.width, e.mask.height), (w as usize, h as usize));
+            proptest::prop_assert_eq!(e.area, e.mask.area());
+            let [x, y, ww, wh] = e.window;
+            proptest::prop_assert!(x + ww <= w && y + wh <= h, "{:?}", e.window);
+            if e.outcome == Outcome::Positive {
+                proptest::prop_assert!(e.area > 0);
+            }
+        }
+    }
 }
