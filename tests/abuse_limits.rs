@@ -149,7 +149,11 @@ fn abusive_requests_are_refused_cheaply_and_normal_work_goes_on() {
     )
     .unwrap();
     assert_eq!(st, 201, "{}", String::from_utf8_lossy(&body));
-    let frame = png(&image::RgbImage::from_pixel(430, 350, image::Rgb([90, 110, 80])));
+    let frame = png(&image::RgbImage::from_pixel(
+        430,
+        350,
+        image::Rgb([90, 110, 80]),
+    ));
     let (st, _) = request(&addr, "POST", "/segment", Some("image/png"), &frame).unwrap();
     assert_eq!(st, 200);
     assert!(

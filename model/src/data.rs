@@ -25,6 +25,13 @@
 //! a saturation change. A model trained on the sim's 36 training objects without colour changes reached
 //! AP@0.5 0.78 on training images and 0.27 on the unseen test objects: it had learned the
 //! training objects rather than objectness.
+//!
+//! Copy-paste (`paste`, `paste_texture`): a share of the crops around a labelled object
+//! (positives and hard negatives) keep only the object's mask pixels and take the rest from
+//! another background — a random window of another training image, or a random texture
+//! (oriented gratings of random period, sharpness and two random colours); the same share
+//! of random negatives becomes a pure texture. A robot sees few table surfaces; pasting
+//! teaches that an object is a thing on any surface, and that a pattern is not an object.
 
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -377,14 +384,18 @@ pub struct SamplingConfig {
     pub background_fraction: f64,
     /// Copy-paste: share of the crops built around a labelled object (positives and hard
     /// negatives) whose pixels off the object's mask are replaced by another background
-    /// (0 = off). The object then comes on backgrounds its own image never showed, so the
-    /// network cannot tie "object" to the few table textures the robot saw.
+    /// (0 = off; default 0.5). The object then comes on backgrounds its own image never
+    /// showed, so the network cannot tie "object" to the few table textures the robot saw.
+    /// Configurations written before it existed read as 0.
     #[serde(default)]
     pub paste: f64,
     /// Of those pastes, the share whose new background is a random texture (oriented
     /// gratings of random period, sharpness and colours) rather than a random window of
     /// another training image; the same share of random negatives becomes a pure texture
-    /// crop, so patterns alone are background.
+    /// crop, so patterns alone are background (default 0.5). On the sim, 1200 RSL steps on
+    /// a demo's self-labels gave test AP@0.3 0.21 / 0.17 (two seeds) without pasting, 0.16
+    /// with image pastes only, 0.29 with textures only and 0.29 with half of each
+    /// (docs/results.md).
     #[serde(default)]
     pub paste_texture: f64,
 }
@@ -458,8 +469,8 @@ impl Default for SamplingConfig {
             saturation: 0.5,
             rotate: 45.0,
             background_fraction: default_background_fraction(),
-            paste: 0.0,
-            paste_texture: 0.0,
+            paste: 0.5,
+            paste_texture: 0.5,
         }
     }
 }
@@ -1379,6 +1390,54 @@ mod tests {
         for (i, p) in rgb.pixels().enumerate() {
             assert!((out[i] - f32::from(p.0[0]) / 255.0).abs() < 1e-6);
             assert!((out[2 * plane + i] - f32::from(p.0[2]) / 255.0).abs() < 1e-6);
+        }
+    }
+
+    #[test]
+    fn a_paste_keeps_the_object_and_replaces_the_rest() {
+        let net = NetConfig::tiny();
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        let (rgb, masks) = synthetic::image(net.crop() as u32, net.crop() as u32, 1, &mut rng);
+        let img = TrainImage::new("x", rgb.clone(), &masks);
+        let half = net.crop() as f64 / 2.0;
+        let w = Window {
+            cx: half,
+            cy: half,
+            f: 1.0,
+        };
+        let aug = Augment {
+            flip: true,
+            ..Augment::NONE
+        };
+        let mut crop = Vec::new();
+        render_crop(&img, &w, &net, &aug, &mut crop);
+        let original = crop.clone();
+        let keep = crop_mask(&img.objects[0], &w, &net, &aug);
+        assert_eq!(keep.iter().filter(|&&k| k).count() as u64, masks[0].area());
+        let donor = vec![0.25; crop.len()];
+        paste_over(&mut crop, &donor, &keep);
+        let plane = keep.len();
+        for c in 0..3 {
+            for (i, &k) in keep.iter().enumerate() {
+                let want = if k { original[c * plane + i] } else { 0.25 };
+                assert_eq!(crop[c * plane + i], want);
+            }
+        }
+    }
+
+    #[test]
+    fn texture_crops_are_patterns_in_range() {
+        let set = tiny_set();
+        let net = NetConfig::tiny();
+        let mut s = Sampler::new(set, &net, &SamplingConfig::default(), 9).unwrap();
+        for _ in 0..20 {
+            let t = s.texture_crop();
+            assert_eq!(t.len(), 3 * net.crop() * net.crop());
+            assert!(t.iter().all(|v| (0.0..=1.0).contains(v)));
+            let (lo, hi) = t
+                .iter()
+                .fold((1f32, 0f32), |(a, b), &v| (a.min(v), b.max(v)));
+            assert!(hi > lo, "a flat texture");
         }
     }
 

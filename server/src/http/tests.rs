@@ -734,3 +734,19 @@ fn token_like_query_parameters_are_redacted_in_logs() {
         "/healthz"
     );
 }
+
+#[tokio::test]
+async fn timestamps_beyond_the_stored_range_are_refused() {
+    let app = TestApp::new(|_| {}).await;
+    let mut s = synth(4);
+    // Above i64::MAX: once stored wrapped (as −1) and then mis-filtered.
+    s.meta.started_at_ms = 1 << 63;
+    s.meta.finished_at_ms = (1 << 63) + 5;
+    let (st, body) = app.post_parts(&s.parts(), None).await;
+    assert_eq!(
+        (st, error_code(&body)),
+        (StatusCode::UNPROCESSABLE_ENTITY, "unprocessable"),
+        "{body}"
+    );
+    assert_eq!(app.state.store.count_interactions().await.unwrap(), 0);
+}
