@@ -1,6 +1,6 @@
 //! Training data: the [`Dataset`] abstraction (images with instance masks, in memory), its
 //! sources ([`DataSource`]: a COCO directory now, the interaction store later), the DeepMask
-//! window sampler with the augmentation of DESIGN.md §5, and a [`Loader`] that prepares batches
+//! window sampler with the augmentation described below, and a [`Loader`] that prepares batches
 //! on its own thread behind a bounded channel so the model step never waits on it.
 //!
 //! Geometry. A window is a square of `window` pixels in network space, placed in the image by
@@ -341,7 +341,7 @@ impl Dataset for TrainSet {
     }
 }
 
-/// Sampling and augmentation parameters (DESIGN.md §5).
+/// Sampling and augmentation parameters (the module notes describe each).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct SamplingConfig {
     /// Positive scale jitter: log2 of the size factor is U(−j, j) (paper 0.25).

@@ -734,7 +734,7 @@ mod tests {
             .find(|c| c.name == "design_golden")
             .expect("golden case");
         let r = evaluate(&case.gt, &case.dets).unwrap();
-        // DESIGN.md §7: 0.834983 from pycocotools 2.0.11; VOC all-point would be 0.8333.
+        // pycocotools 2.0.11 gives 0.834983; VOC all-point would be 0.8333.
         assert!((r.ap30 - 0.834983).abs() < 5e-7, "{}", r.ap30);
         assert!((r.ap50 - 0.834983).abs() < 5e-7, "{}", r.ap50);
         assert!((r.ap30_voc_all - 5.0 / 6.0).abs() < 1e-12);

@@ -7,7 +7,7 @@
 //!   against fixtures generated with pycocotools in `tests/fixtures/`).
 //! - [`coco`]: COCO instances dataset/result types and the dataset directory layout
 //!   (`DIR/annotations.json`, `DIR/images/`).
-//! - [`wire`]: the HTTP JSON protocol between worker and server (DESIGN.md §3): segment
+//! - [`wire`]: the HTTP JSON protocol between worker and server (README.md, "The server"): segment
 //!   query/response, interaction metadata and records, and the one error shape.
 
 pub mod coco;

@@ -1,4 +1,4 @@
-//! The JSON wire protocol between worker and server (DESIGN.md §3).
+//! The JSON wire protocol between worker and server (README.md, "The server").
 //!
 //! - `POST /segment?max=&min_score=&nms_iou=` ([`SegmentQuery`]) answers a
 //!   [`SegmentResponse`] of [`Hypothesis`]es with COCO RLE masks.

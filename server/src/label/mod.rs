@@ -1,4 +1,4 @@
-//! Labeling by frame difference (DESIGN.md §4, the paper's self-supervision).
+//! Labeling by frame difference (the paper's self-supervision; docs/architecture.md, step 2).
 //!
 //! For one camera and one interaction there are two examples:
 //! - **pick**: `before` vs `lifted` in a window around the pick pixel. What disappeared is the
