@@ -13,9 +13,13 @@ EXAMPLES=${EXAMPLES:-40}
 MAX_TIME=${MAX_TIME:-300}
 SCHEMATHESIS=${SCHEMATHESIS:-schemathesis==4.32.5}
 
-if ! command -v st >/dev/null 2>&1; then
+if ! python3 -c "import schemathesis.cli" >/dev/null 2>&1; then
   python3 -m pip install -q "$SCHEMATHESIS"
 fi
+# Its console script through the interpreter: no dependence on PATH or pyenv shims.
+st() {
+  python3 -c 'import sys; from schemathesis.cli import schemathesis; sys.argv[0] = "st"; sys.exit(schemathesis())' "$@"
+}
 
 work=$(mktemp -d)
 server=""
