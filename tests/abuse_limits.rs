@@ -6,14 +6,14 @@
 //! documented JSON error, keep serving a normal upload and segmentation at once, leave no
 //! staging directory behind, and stay within a resident-memory bound (VmHWM).
 
-use std::io::{BufRead, BufReader, Write};
+use std::io::Write;
 use std::path::Path;
-use std::process::{Child, Command, Stdio};
+use std::process::{Child, Command};
 use std::time::{Duration, Instant};
 
 mod common;
 
-use common::request;
+use common::{request, spawn_server};
 use commonfate_server::synth::{SynthInteraction, multipart_body, png};
 
 /// Address-space ceiling of the server process (virtual: thread stacks and allocator arenas
@@ -33,27 +33,13 @@ fn start(data: &Path, model: &Path) -> (Child, String) {
         eprintln!("prlimit not found: running without the address-space ceiling");
         Command::new(bin)
     };
-    let mut child = cmd
-        .args(["serve", "--data"])
-        .arg(data)
-        .args(["--addr", "127.0.0.1:0", "--model"])
-        .arg(model)
-        .args(["--ingest-concurrency", "2", "--body-idle-secs", "2"])
-        .env("RUST_LOG", "warn")
-        .env("NO_COLOR", "1")
-        .stdout(Stdio::piped())
-        .stderr(Stdio::null())
-        .spawn()
-        .expect("spawn commonfate serve");
-    let stdout = child.stdout.take().unwrap();
-    let mut line = String::new();
-    BufReader::new(stdout).read_line(&mut line).unwrap();
-    let addr = line
-        .trim()
-        .strip_prefix("commonfate listening on http://")
-        .unwrap_or_else(|| panic!("unexpected first line {line:?}"))
-        .to_string();
-    (child, addr)
+    spawn_server(
+        cmd.args(["serve", "--data"])
+            .arg(data)
+            .args(["--addr", "127.0.0.1:0", "--model"])
+            .arg(model)
+            .args(["--ingest-concurrency", "2", "--body-idle-secs", "2"]),
+    )
 }
 
 fn peak_rss_kb(pid: u32) -> u64 {

@@ -14,7 +14,6 @@
 mod common;
 
 use std::collections::BTreeMap;
-use std::io::{BufRead, BufReader};
 use std::path::Path;
 use std::process::{Child, Command, Stdio};
 use std::sync::Arc;
@@ -30,27 +29,17 @@ fn free_port() -> u16 {
 }
 
 fn start_server(data: &Path, model: &Path, port: u16) -> Child {
-    let mut child = Command::new(env!("CARGO_BIN_EXE_commonfate"))
-        .args(["serve", "--data"])
-        .arg(data)
-        .args(["--addr", &format!("127.0.0.1:{port}")])
-        .arg("--model")
-        .arg(model)
-        .args(["--update-interval", "50", "--train-preset", "tiny"])
-        .args(["--train-steps", "4", "--train-batch", "8"])
-        .env("RUST_LOG", "warn")
-        .env("NO_COLOR", "1")
-        .stdout(Stdio::piped())
-        .stderr(Stdio::null())
-        .spawn()
-        .expect("spawn commonfate serve");
-    let stdout = child.stdout.take().unwrap();
-    let mut line = String::new();
-    BufReader::new(stdout).read_line(&mut line).unwrap();
-    assert!(
-        line.starts_with("commonfate listening on"),
-        "unexpected first line {line:?}"
+    let (child, addr) = common::spawn_server(
+        Command::new(env!("CARGO_BIN_EXE_commonfate"))
+            .args(["serve", "--data"])
+            .arg(data)
+            .args(["--addr", &format!("127.0.0.1:{port}")])
+            .arg("--model")
+            .arg(model)
+            .args(["--update-interval", "50", "--train-preset", "tiny"])
+            .args(["--train-steps", "4", "--train-batch", "8"]),
     );
+    assert_eq!(addr, format!("127.0.0.1:{port}"));
     child
 }
 

@@ -7,39 +7,25 @@
 //! Talks plain HTTP/1.0 over std sockets (no client dependency).
 
 use std::collections::BTreeSet;
-use std::io::{BufRead, BufReader};
 use std::path::Path;
-use std::process::{Child, Command, Stdio};
+use std::process::{Child, Command};
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 mod common;
 
-use common::{all_interactions, request};
+use common::{all_interactions, request, spawn_server};
 use commonfate_server::store::sha256_hex;
 use commonfate_server::synth::{SynthInteraction, multipart_body};
 
 fn start(data: &Path) -> (Child, String) {
-    let mut child = Command::new(env!("CARGO_BIN_EXE_commonfate"))
-        .args(["serve", "--data"])
-        .arg(data)
-        .args(["--addr", "127.0.0.1:0"])
-        .env("RUST_LOG", "warn")
-        .env("NO_COLOR", "1")
-        .stdout(Stdio::piped())
-        .stderr(Stdio::null())
-        .spawn()
-        .expect("spawn commonfate serve");
-    let stdout = child.stdout.take().unwrap();
-    let mut line = String::new();
-    BufReader::new(stdout).read_line(&mut line).unwrap();
-    let addr = line
-        .trim()
-        .strip_prefix("commonfate listening on http://")
-        .unwrap_or_else(|| panic!("unexpected first line {line:?}"))
-        .to_string();
-    (child, addr)
+    spawn_server(
+        Command::new(env!("CARGO_BIN_EXE_commonfate"))
+            .args(["serve", "--data"])
+            .arg(data)
+            .args(["--addr", "127.0.0.1:0"]),
+    )
 }
 
 fn upload(addr: &str, s: &SynthInteraction) -> std::io::Result<u16> {

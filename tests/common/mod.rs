@@ -1,9 +1,33 @@
 //! Helpers shared by the process-level tests: plain HTTP/1.0 over std sockets (no client
 //! dependency).
 
-use std::io::{Read, Write};
+use std::io::{BufRead, BufReader, Read, Write};
 use std::net::TcpStream;
+use std::process::{Child, Command, Stdio};
 use std::time::Duration;
+
+/// Spawns `cmd` (a `commonfate serve …` command line, possibly behind a wrapper such as
+/// `prlimit`) with warnings-only logging, waits for its "listening" line and returns the
+/// child and its `host:port`.
+#[allow(dead_code)]
+pub fn spawn_server(cmd: &mut Command) -> (Child, String) {
+    let mut child = cmd
+        .env("RUST_LOG", "warn")
+        .env("NO_COLOR", "1")
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()
+        .expect("spawn commonfate serve");
+    let stdout = child.stdout.take().unwrap();
+    let mut line = String::new();
+    BufReader::new(stdout).read_line(&mut line).unwrap();
+    let addr = line
+        .trim()
+        .strip_prefix("commonfate listening on http://")
+        .unwrap_or_else(|| panic!("unexpected first line {line:?}"))
+        .to_string();
+    (child, addr)
+}
 
 /// One HTTP/1.0 request; returns (status, body).
 pub fn request(
@@ -40,6 +64,7 @@ pub fn request(
 }
 
 /// Every stored interaction record, following `GET /interactions` cursor pages.
+#[allow(dead_code)]
 pub fn all_interactions(addr: &str) -> Vec<serde_json::Value> {
     let mut out = Vec::new();
     let mut cursor: Option<String> = None;
