@@ -47,7 +47,13 @@ fn tiny_train(steps: usize, loss: MaskLoss) -> TrainConfig {
 fn loss_decreases_on_a_fixed_batch() {
     let (_dir, set) = synthetic_set(4, 80, 64, 11);
     let cfg = NetConfig::tiny();
-    let mut sampler = Sampler::new(set, &cfg, &SamplingConfig::default(), 3).unwrap();
+    // The optimizers are under test here, not the data: without copy-paste's random textures
+    // the fixed batch is the plain one the step sizes below were chosen for.
+    let sampling = SamplingConfig {
+        paste: 0.0,
+        ..SamplingConfig::default()
+    };
+    let mut sampler = Sampler::new(set, &cfg, &sampling, 3).unwrap();
     for (kind, loss, optimizer) in [
         (BatchKind::Score, MaskLoss::Ce, OptimizerKind::Sgd),
         (BatchKind::Mask, MaskLoss::Ce, OptimizerKind::Sgd),
