@@ -1372,8 +1372,9 @@ mod tests {
         assert!(batch.images.iter().all(|v| (0.0..=1.0).contains(v)));
     }
 
-    #[test]
-    fn identity_window_reproduces_the_image() {
+    /// A one-object image exactly the tiny preset's crop in size, and the window whose crop
+    /// is the image itself.
+    fn crop_sized_image() -> (NetConfig, RgbImage, Vec<Mask>, TrainImage, Window) {
         let net = NetConfig::tiny();
         let mut rng = ChaCha8Rng::seed_from_u64(5);
         let (rgb, masks) = synthetic::image(net.crop() as u32, net.crop() as u32, 1, &mut rng);
@@ -1384,6 +1385,12 @@ mod tests {
             cy: half,
             f: 1.0,
         };
+        (net, rgb, masks, img, w)
+    }
+
+    #[test]
+    fn identity_window_reproduces_the_image() {
+        let (net, rgb, _, img, w) = crop_sized_image();
         let mut out = Vec::new();
         render_crop(&img, &w, &net, &Augment::NONE, &mut out);
         let plane = net.crop() * net.crop();
@@ -1395,16 +1402,7 @@ mod tests {
 
     #[test]
     fn a_paste_keeps_the_object_and_replaces_the_rest() {
-        let net = NetConfig::tiny();
-        let mut rng = ChaCha8Rng::seed_from_u64(5);
-        let (rgb, masks) = synthetic::image(net.crop() as u32, net.crop() as u32, 1, &mut rng);
-        let img = TrainImage::new("x", rgb.clone(), &masks);
-        let half = net.crop() as f64 / 2.0;
-        let w = Window {
-            cx: half,
-            cy: half,
-            f: 1.0,
-        };
+        let (net, _, masks, img, w) = crop_sized_image();
         let aug = Augment {
             flip: true,
             ..Augment::NONE

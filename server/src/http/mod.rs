@@ -52,7 +52,7 @@ pub struct AppState {
     pub auth: Arc<auth::Auth>,
     /// Processing slots for uploads.
     pub ingest_slots: Arc<tokio::sync::Semaphore>,
-    /// Uploads admitted (processing or waiting for a slot), bodies complete.
+    /// Uploads admitted: arriving, waiting for a slot or in progress.
     pub ingest_waiting: Arc<AtomicUsize>,
     /// Uploads whose bodies are arriving.
     pub ingest_receiving: Arc<AtomicUsize>,
