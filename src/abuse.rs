@@ -13,7 +13,7 @@ use clap::Args;
 use commonfate_server::config::ServerConfig;
 use commonfate_server::startup::Application;
 use commonfate_server::synth::{SynthInteraction, multipart_body, png};
-use commonfate_worker::sim::dataset::{DatasetSpec, Preset, sample};
+use commonfate_sim::dataset::{DatasetSpec, Preset, sample};
 use tokio::io::AsyncWriteExt;
 
 /// `bench abuse`.

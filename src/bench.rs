@@ -11,7 +11,7 @@ use commonfate_model::proposals::{ProposalEngine, ProposalOptions};
 use commonfate_model::runtime::RuntimeOptions;
 use commonfate_server::config::ServerConfig;
 use commonfate_server::startup::Application;
-use commonfate_worker::sim::dataset::{DatasetSpec, Preset, sample};
+use commonfate_sim::dataset::{DatasetSpec, Preset, sample};
 
 /// Benchmarks.
 #[derive(Debug, Subcommand)]

@@ -29,8 +29,8 @@ use commonfate_model::config::NetConfig;
 use commonfate_model::data::{Dataset, Instance, Sampler, SamplingConfig, TrainImage, TrainSet};
 use commonfate_model::loss::MaskLoss;
 use commonfate_model::train::{RunOptions, TrainConfig};
-use commonfate_worker::sim::dataset::{DatasetSpec, write_dataset};
-use commonfate_worker::sim::{Split, WorldConfig};
+use commonfate_sim::dataset::{DatasetSpec, write_dataset};
+use commonfate_sim::{Split, WorldConfig};
 use indicatif::{ProgressBar, ProgressStyle};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -618,8 +618,8 @@ pub fn run(args: CurveArgs) -> anyhow::Result<()> {
         let pairs = (b as usize).min(args.max_images);
         let dir = sets.join("passive-compare");
         bar.set_message(format!("recording {pairs} passive pairs"));
-        commonfate_worker::sim::passive::record_passive(
-            &commonfate_worker::sim::passive::PassiveSpec {
+        commonfate_sim::passive::record_passive(
+            &commonfate_sim::passive::PassiveSpec {
                 count: pairs,
                 seed: args.seed + 500,
                 ..Default::default()

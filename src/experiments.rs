@@ -35,12 +35,12 @@ use commonfate_proto::coco::{CocoDataset, CocoResult, OBJECT_CATEGORY_ID};
 use commonfate_server::config::ServerConfig;
 use commonfate_server::http::dataset::CocoSelection;
 use commonfate_server::startup::Application;
+use commonfate_sim::Split;
+use commonfate_sim::WorldConfig;
+use commonfate_sim::dataset::{DatasetSpec, write_dataset};
 use commonfate_worker::client::{Client, ClientConfig};
 use commonfate_worker::daemon::{Daemon, DaemonConfig};
 use commonfate_worker::robot::SimRobot;
-use commonfate_worker::sim::Split;
-use commonfate_worker::sim::WorldConfig;
-use commonfate_worker::sim::dataset::{DatasetSpec, write_dataset};
 use indicatif::{ProgressBar, ProgressStyle};
 use serde::Serialize;
 

@@ -37,7 +37,7 @@ enum Command {
     /// Run a robot worker (sim or HTTP robot bridge): segment, pick, place, spool, upload.
     Work(commonfate_worker::cli_work::WorkArgs),
     /// The simulated tabletop: COCO benchmark sets, preview sheet, pick error-mode mix.
-    Sim(commonfate_worker::sim::cli::SimArgs),
+    Sim(commonfate_sim::cli::SimArgs),
     /// Evaluate an exported model on a COCO directory: AP@0.3/0.5 and per-stage timings.
     Eval(commonfate_model::eval_cli::EvalArgs),
     /// The downstream task: move objects (sim robot) until the table looks like a target
@@ -73,7 +73,7 @@ fn main() -> anyhow::Result<()> {
         Command::Bench(cmd) => bench::run(cmd),
         Command::Train(args) => commonfate_model::train_cli::run(args),
         Command::Work(args) => commonfate_worker::cli_work::run(args),
-        Command::Sim(args) => commonfate_worker::sim::cli::run(args),
+        Command::Sim(args) => commonfate_sim::cli::run(args),
         Command::Eval(args) => commonfate_model::eval_cli::run(args),
         Command::Rearrange(args) => rearrange::run(args),
     }

@@ -127,14 +127,11 @@ fn two_sim_workers_retrain_and_survive_sigkill_of_server_and_worker() {
     let stop = Arc::new(AtomicBool::new(false));
     let (ok, down) = (Arc::new(AtomicUsize::new(0)), Arc::new(AtomicUsize::new(0)));
     let png = {
-        let spec = commonfate_worker::sim::dataset::DatasetSpec {
+        let spec = commonfate_sim::dataset::DatasetSpec {
             count: 1,
-            ..commonfate_worker::sim::dataset::DatasetSpec::preset(
-                commonfate_worker::sim::dataset::Preset::Test,
-                1,
-            )
+            ..commonfate_sim::dataset::DatasetSpec::preset(commonfate_sim::dataset::Preset::Test, 1)
         };
-        let img = commonfate_worker::sim::dataset::sample(&spec, 0).image;
+        let img = commonfate_sim::dataset::sample(&spec, 0).image;
         let mut buf = Vec::new();
         img.write_to(&mut std::io::Cursor::new(&mut buf), image::ImageFormat::Png)
             .unwrap();

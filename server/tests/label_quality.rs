@@ -7,7 +7,7 @@
 
 use commonfate_proto::mask::Mask;
 use commonfate_server::label::{LabelConfig, Outcome, label_camera};
-use commonfate_worker::sim::{PickOutcome, World, WorldConfig};
+use commonfate_sim::{PickOutcome, World, WorldConfig};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 

@@ -12,18 +12,25 @@ use commonfate_proto::wire::SegmentQuery;
 use crate::client::{Client, ClientConfig};
 use crate::daemon::{Daemon, DaemonConfig, StepOutcome};
 use crate::policy::PolicyConfig;
-use crate::robot::{BridgeConfig, HttpRobot, Robot, SimRobot};
-use crate::sim::WorldConfig;
+#[cfg(feature = "sim")]
+use crate::robot::SimRobot;
+use crate::robot::{BridgeConfig, HttpRobot, Robot};
 use crate::spool::Spool;
+#[cfg(feature = "sim")]
+use commonfate_sim::WorldConfig;
 
 /// Which robot backend drives the arm.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
 pub enum RobotKind {
-    /// The built-in simulated tabletop.
+    /// The simulated tabletop (`commonfate-sim`; needs a build with the `sim` feature, as
+    /// the `commonfate` binary has).
     Sim,
     /// A real arm behind the JSON-over-HTTP robot bridge (worker/BRIDGE.md).
     Http,
 }
+
+/// The default `--robot`: the simulator where it is built in, else the bridge.
+const DEFAULT_ROBOT: &str = if cfg!(feature = "sim") { "sim" } else { "http" };
 
 /// Run a robot worker: segment, pick, place, spool, upload.
 #[derive(Debug, Clone, Args)]
@@ -39,7 +46,7 @@ pub struct WorkArgs {
     #[arg(long, env = "COMMONFATE_TOKEN", hide_env_values = true)]
     pub token: Option<String>,
     /// Robot backend.
-    #[arg(long, env = "COMMONFATE_ROBOT", value_enum, default_value = "sim")]
+    #[arg(long, env = "COMMONFATE_ROBOT", value_enum, default_value = DEFAULT_ROBOT)]
     pub robot: RobotKind,
     /// Robot bridge base URL (with `--robot http`).
     #[arg(long, env = "COMMONFATE_BRIDGE")]
@@ -162,6 +169,12 @@ pub fn run(args: WorkArgs) -> anyhow::Result<()> {
         ..DaemonConfig::default()
     };
     match args.robot {
+        #[cfg(not(feature = "sim"))]
+        RobotKind::Sim => anyhow::bail!(
+            "this worker was built without the simulator: use --robot http --bridge URL, \
+             or build it with `--features sim` (the `commonfate work` command has it)"
+        ),
+        #[cfg(feature = "sim")]
         RobotKind::Sim => {
             let world = match &args.world_config {
                 Some(p) => {

@@ -1,9 +1,10 @@
-//! commonfate robot worker: the simulated tabletop world ([`sim`]), the [`robot::Robot`]
-//! trait with its sim and HTTP-bridge backends, the paper's [`policy`], the durable
+//! commonfate robot worker: the [`robot::Robot`] trait with its HTTP-bridge backend (and,
+//! with the `sim` feature, the simulated robot over `commonfate-sim`), the paper's [`policy`], the durable
 //! [`spool`], the server [`client`] and the worker loop ([`daemon`]).
 //!
-//! Builds without tokio, axum, sqlx or the ML stack: the robot PC installs only this crate
-//! (`cargo install --path worker` gives the `commonfate-worker` binary).
+//! Builds without tokio, axum, sqlx, the ML stack or the simulator: the robot PC installs
+//! only this crate (`cargo install --path worker` gives the `commonfate-worker` binary;
+//! `--features sim` adds `--robot sim`).
 
 #[cfg(feature = "cli")]
 pub mod cli_work;
@@ -12,5 +13,4 @@ pub mod daemon;
 pub mod multipart;
 pub mod policy;
 pub mod robot;
-pub mod sim;
 pub mod spool;

@@ -10,11 +10,11 @@ use std::time::{Duration, Instant};
 
 use common::{FakeServer, Request, Response};
 use commonfate_proto::wire::{Hypothesis, InteractionMeta, SegmentResponse};
+use commonfate_sim::WorldConfig;
 use commonfate_worker::client::{Client, ClientConfig};
 use commonfate_worker::daemon::{Daemon, DaemonConfig, StepOutcome, WorkerError};
 use commonfate_worker::multipart;
 use commonfate_worker::robot::SimRobot;
-use commonfate_worker::sim::WorldConfig;
 use commonfate_worker::spool::Spool;
 
 const TOKEN: &str = "wtok";

@@ -562,7 +562,7 @@ async fn full_queue_answers_429_with_retry_after() {
 
 #[tokio::test]
 async fn segment_matches_eval_predictions_on_sim_test_images() {
-    use commonfate_worker::sim::dataset::{DatasetSpec, Preset, write_dataset};
+    use commonfate_sim::dataset::{DatasetSpec, Preset, write_dataset};
     let (app, m) = with_model(|_| {}).await;
     let data = tempfile::tempdir().unwrap();
     let spec = DatasetSpec {
@@ -710,7 +710,7 @@ async fn scheduler_trains_from_scratch_then_fine_tunes_and_swaps() {
 async fn scheduler_keeps_the_old_model_when_validation_ap_drops() {
     use crate::scheduler::StepOutcome;
     use crate::store::RunState;
-    use commonfate_worker::sim::dataset::{DatasetSpec, Preset, write_dataset};
+    use commonfate_sim::dataset::{DatasetSpec, Preset, write_dataset};
     let data = tempfile::tempdir().unwrap();
     let coco = data.path().join("val");
     let spec = DatasetSpec {

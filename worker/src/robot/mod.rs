@@ -1,18 +1,21 @@
 //! The robot behind one trait ([`Robot`]): capture per camera, pick, place, the automatic
 //! reset, a safe `park`, and the calibration between camera pixels and arena coordinates
-//! ([`Calibration`]). Two backends: [`SimRobot`] (the simulated tabletop of [`crate::sim`])
-//! and [`HttpRobot`] (the JSON-over-HTTP robot bridge of `worker/BRIDGE.md`). The policy
+//! ([`Calibration`]). Two backends: `SimRobot` (the simulated tabletop of `commonfate-sim`,
+//! with the `sim` feature) and [`HttpRobot`] (the JSON-over-HTTP robot bridge of `worker/BRIDGE.md`). The policy
 //! and the daemon never know which one they drive.
 
 mod http;
+#[cfg(feature = "sim")]
 mod sim;
 
 use std::collections::BTreeMap;
 
 pub use http::{BridgeConfig, BridgeInfo, CameraInfo, HttpRobot};
+#[cfg(feature = "sim")]
 pub use sim::SimRobot;
 
-use crate::sim::camera::Homography;
+pub use commonfate_proto::geometry::Homography;
+pub use commonfate_proto::png::{encode_png, save_png};
 
 /// Why a robot command failed. Any of these makes the daemon park the arm and stop.
 #[derive(Debug, thiserror::Error)]
@@ -97,31 +100,6 @@ impl Frame {
             height: img.height(),
         }
     }
-}
-
-/// `img` as PNG with fast deflate and adaptive filtering. On 430×350 sim frames this is
-/// ~16× faster to encode than the `image` crate's default ("balanced") compression for files
-/// under 1 % larger (1.8 vs 30 ms, 316 vs 313 kB on the 2-core machine): the robot encodes
-/// every camera before and after every pick and place, so the default cost more CPU than the
-/// server's segmentation.
-pub fn encode_png(img: &image::RgbImage) -> Vec<u8> {
-    use image::ImageEncoder;
-    use image::codecs::png::{CompressionType, FilterType, PngEncoder};
-    let mut out = Vec::new();
-    PngEncoder::new_with_quality(&mut out, CompressionType::Fast, FilterType::Adaptive)
-        .write_image(
-            img.as_raw(),
-            img.width(),
-            img.height(),
-            image::ExtendedColorType::Rgb8,
-        )
-        .expect("PNG encoding into memory cannot fail; this is a bug");
-    out
-}
-
-/// Writes `img` to `path` as PNG with [`encode_png`]'s settings.
-pub fn save_png(img: &image::RgbImage, path: &std::path::Path) -> std::io::Result<()> {
-    std::fs::write(path, encode_png(img))
 }
 
 /// What a pick did, as far as the robot can tell.

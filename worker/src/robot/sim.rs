@@ -6,7 +6,7 @@
 use std::collections::BTreeMap;
 
 use super::{Calibration, Frame, PickFeedback, Robot, RobotError};
-use crate::sim::{ARENA_H, ARENA_W, IMAGE_H, IMAGE_W, PickOutcome, World, WorldConfig};
+use commonfate_sim::{ARENA_H, ARENA_W, IMAGE_H, IMAGE_W, PickOutcome, World, WorldConfig};
 
 /// The simulated robot.
 #[derive(Debug)]
@@ -36,7 +36,7 @@ impl SimRobot {
                 world.num_cameras()
             )));
         }
-        let rig = crate::sim::camera::rig();
+        let rig = commonfate_sim::camera::rig();
         let cams: Vec<(u32, u32, [f64; 9])> = rig[..cameras]
             .iter()
             .map(|c| (IMAGE_W, IMAGE_H, c.arena_to_image.m))
@@ -140,7 +140,7 @@ impl Robot for SimRobot {
         let bg = self.world.background();
         let mut tags = BTreeMap::new();
         tags.insert("robot".into(), "sim".into());
-        match crate::sim::background_info(bg) {
+        match commonfate_sim::background_info(bg) {
             Some(info) => {
                 tags.insert("background".into(), info.name);
                 tags.insert("background_split".into(), info.split.to_string());

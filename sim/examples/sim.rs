@@ -2,7 +2,7 @@
 //! quick iteration): the same as `commonfate sim …`.
 
 use clap::Parser;
-use commonfate_worker::sim::cli::{SimArgs, SimCommand, run};
+use commonfate_sim::cli::{SimArgs, SimCommand, run};
 
 /// The simulated tabletop world.
 #[derive(Debug, Parser)]

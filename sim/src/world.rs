@@ -505,7 +505,7 @@ impl World {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::sim::PickOutcome;
+    use crate::PickOutcome;
 
     #[test]
     fn displacing_moves_exactly_the_named_objects_and_clones_are_independent() {

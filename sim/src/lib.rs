@@ -1,4 +1,4 @@
-//! The simulated tabletop world of the paper's setup (DESIGN §6): a 430x350 arena
+//! The simulated tabletop world of the paper's setup: a 430x350 arena
 //! seen by four cameras, procedural objects and backgrounds in train / validation /
 //! test splits, a parallel-jaw robot with the paper's error modes, soft shadows,
 //! lighting changes, sensor noise, exact visible-instance ground truth, and COCO
@@ -14,7 +14,7 @@
 //! One interaction of the paper's loop, with ground truth standing in for the model:
 //!
 //! ```
-//! use commonfate_worker::sim::{PickOutcome, World, WorldConfig};
+//! use commonfate_sim::{PickOutcome, World, WorldConfig};
 //!
 //! let mut world = World::new(WorldConfig::default(), 7);
 //! world.maintain(); // the automatic reset / background change, when due

@@ -282,7 +282,7 @@ pub fn render_bench(frames: usize, seed: u64) -> RenderBench {
     let img = last.expect("at least one frame; this is a bug");
     let t = Instant::now();
     for _ in 0..frames.min(20) {
-        std::hint::black_box(crate::robot::encode_png(&img));
+        std::hint::black_box(commonfate_proto::png::encode_png(&img));
     }
     let png_ms = t.elapsed().as_secs_f64() * 1000.0 / frames.min(20) as f64;
     RenderBench {

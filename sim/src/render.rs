@@ -293,7 +293,7 @@ pub(crate) fn render(scene: &Scene, cam: usize, noise: Noise) -> (RgbImage, Vec<
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::sim::scene::{Light, random_layout};
+    use crate::scene::{Light, random_layout};
     use rand::SeedableRng;
     use rand_chacha::ChaCha8Rng;
 

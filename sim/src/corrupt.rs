@@ -1,5 +1,4 @@
-//! Label corruption that imitates the errors of interaction labels (paper §3, DESIGN
-//! §4): partial masks (a nudged object only half moves), two touching or nearby
+//! Label corruption that imitates the errors of interaction labels (paper §3): partial masks (a nudged object only half moves), two touching or nearby
 //! objects merged into one mask (both moved at once), spurious blobs (lighting or
 //! shadow changes), and dropped objects (missed grasps). Used to build noisy
 //! training sets for the robust-set-loss experiment; rates are per mask (per image for

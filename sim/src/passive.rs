@@ -128,7 +128,7 @@ pub fn record_passive(
         let max_area =
             (f64::from(before.width()) * f64::from(before.height()) * spec.max_area_frac) as u64;
         let file_name = format!("{:06}_c{cam}_before.png", i + 1);
-        crate::robot::save_png(&before, &images_dir.join(&file_name))
+        commonfate_proto::png::save_png(&before, &images_dir.join(&file_name))
             .map_err(|e| SimError::Encode(format!("writing {file_name}: {e}")))?;
         let img = CocoImage {
             id: i as u64 + 1,

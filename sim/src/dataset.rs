@@ -323,7 +323,7 @@ pub fn write_dataset(
                     let smp = sample(spec, i);
                     let file_name = format!("{i:06}.png");
                     let path = images_dir.join(&file_name);
-                    if let Err(e) = crate::robot::save_png(&smp.image, &path) {
+                    if let Err(e) = commonfate_proto::png::save_png(&smp.image, &path) {
                         failed.store(true, Ordering::Relaxed);
                         let mut fe = first_error.lock().expect("lock poisoned; this is a bug");
                         fe.get_or_insert(SimError::Encode(format!(

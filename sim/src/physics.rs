@@ -578,7 +578,7 @@ fn shove_chain(scene: &mut Scene, i: usize, depth: usize) {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::sim::scene::Light;
+    use crate::scene::Light;
     use rand::SeedableRng;
     use rand_chacha::ChaCha8Rng;
 
@@ -665,7 +665,7 @@ mod tests {
 #[cfg(test)]
 mod rate_tests {
     use super::*;
-    use crate::sim::scene::Light;
+    use crate::scene::Light;
     use rand::SeedableRng;
     use rand_chacha::ChaCha8Rng;
     use std::f64::consts::FRAC_PI_2;
