@@ -1,8 +1,9 @@
-//! Label corruption that imitates the errors of interaction labels (paper §3): partial masks (a nudged object only half moves), two touching or nearby
-//! objects merged into one mask (both moved at once), spurious blobs (lighting or
-//! shadow changes), and dropped objects (missed grasps). Used to build noisy
-//! training sets for the robust-set-loss experiment; rates are per mask (per image for
-//! spurious blobs) and every change is recorded.
+//! Label corruption that imitates the errors of interaction labels (paper §3): partial
+//! masks (a nudged object only half moves), two touching or nearby objects merged into one
+//! mask (both moved at once), spurious blobs (lighting or shadow changes), and dropped
+//! objects (missed grasps). Used to build noisy training sets for the robust-set-loss
+//! experiment; rates are per mask (per image for spurious blobs) and every change is
+//! recorded.
 
 use std::f64::consts::TAU;
 
