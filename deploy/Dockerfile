@@ -4,8 +4,10 @@
 FROM rust:1.95-bookworm AS build
 WORKDIR /src
 COPY . .
+# The worker image carries the simulated robot too (`COMMONFATE_ROBOT=sim`, the compose
+# file's sim-worker); a robot PC built with plain `cargo install --path worker` has no simulator.
 RUN cargo build --release --locked --bin commonfate --bin commonfate-server \
- && cargo build --release --locked -p commonfate-worker --bin commonfate-worker \
+ && cargo build --release --locked -p commonfate-worker --features sim --bin commonfate-worker \
  && mkdir -p /out \
  && cp target/release/commonfate target/release/commonfate-server \
        target/release/commonfate-worker /out/
