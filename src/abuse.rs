@@ -74,7 +74,7 @@ async fn bench(a: BenchAbuseArgs) -> anyhow::Result<()> {
     let model = tmp.path().join("model");
     let net = commonfate_model::config::NetConfig::preset(&a.preset)?;
     commonfate_model::train::write_untrained(&model, &net, 0)?;
-    let mut cfg = ServerConfig::for_tests(tmp.path().join("data"));
+    let mut cfg = ServerConfig::defaults(tmp.path().join("data"));
     cfg.model = Some(model);
     let app = Application::build(cfg.clone()).await?;
     let base = format!("http://{}", app.addr());

@@ -157,7 +157,7 @@ fn segment(a: BenchSegmentArgs) -> anyhow::Result<()> {
         .worker_threads(2)
         .enable_all()
         .build()?;
-    let mut cfg = ServerConfig::for_tests(tmp.path().join("data"));
+    let mut cfg = ServerConfig::defaults(tmp.path().join("data"));
     cfg.model = Some(model.clone());
     cfg.tract_threads = a.threads;
     cfg.segment_queue = 64;

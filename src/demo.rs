@@ -417,7 +417,7 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
         .build()
         .context("starting the async runtime")?;
     let data = args.out.join("data");
-    let mut cfg = ServerConfig::for_tests(&data);
+    let mut cfg = ServerConfig::defaults(&data);
     cfg.model = Some(model0.clone());
     cfg.update_interval = args.update_interval;
     cfg.train_steps = args.train_steps;

@@ -413,7 +413,7 @@ fn collect(
         .enable_all()
         .build()
         .context("starting the async runtime")?;
-    let mut cfg = ServerConfig::for_tests(root.join("data"));
+    let mut cfg = ServerConfig::defaults(root.join("data"));
     cfg.model = Some(model.to_path_buf());
     cfg.update_interval = 0;
     cfg.request_timeout_secs = 600;

@@ -10,12 +10,14 @@
 //!   (`DIR/annotations.json`, `DIR/images/`).
 //! - [`wire`]: the HTTP JSON protocol between worker and server (README.md, "The server"): segment
 //!   query/response, interaction metadata and records, and the one error shape.
+//! - [`multipart`]: the `multipart/form-data` writer of uploads (and a parser for tests).
 //! - [`geometry`]: the arena-to-image homography (robot calibration and the sim's cameras).
 //! - `png` (feature `png`): PNG encoding of camera frames with the project's settings.
 
 pub mod coco;
 pub mod geometry;
 pub mod mask;
+pub mod multipart;
 #[cfg(feature = "png")]
 pub mod png;
 pub mod wire;

@@ -1,6 +1,8 @@
-//! A small `multipart/form-data` body builder (RFC 7578) for `POST /interactions`: named
-//! parts with a content type, a boundary checked not to occur in any part, and the exact
-//! bytes kept so a spooled upload is re-sent byte for byte.
+//! The one `multipart/form-data` writer (RFC 7578) of commonfate: [`build`] for the worker's
+//! `POST /interactions` (named parts with a content type, a boundary checked not to occur in
+//! any part, the exact bytes kept so a spooled upload is re-sent byte for byte), and
+//! [`write_body`], the unchecked layout under it, for tests and benches that must also send
+//! what a well-behaved client would not (a part without a content type, a hostile name).
 
 /// One part of a form.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -67,21 +69,36 @@ pub fn build(parts: &[FormPart], seed: u64) -> Result<Multipart, MultipartError>
         n = n.wrapping_add(0x9E37_79B9_7F4A_7C15);
         n = (n ^ (n >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
     };
-    let mut body = Vec::with_capacity(parts.iter().map(|p| p.body.len() + 128).sum());
-    for p in parts {
+    let body = write_body(
+        parts
+            .iter()
+            .map(|p| (p.name.as_str(), Some(p.content_type.as_str()), &p.body[..])),
+        &boundary,
+    );
+    Ok(Multipart { boundary, body })
+}
+
+/// The body of `parts` — `(name, content type, bytes)`, no `Content-Type` header where it
+/// is `None` — with `boundary`, written as given: nothing is checked (see [`build`]).
+pub fn write_body<'a>(
+    parts: impl IntoIterator<Item = (&'a str, Option<&'a str>, &'a [u8])>,
+    boundary: &str,
+) -> Vec<u8> {
+    let mut body = Vec::new();
+    for (name, content_type, bytes) in parts {
         body.extend_from_slice(format!("--{boundary}\r\n").as_bytes());
         body.extend_from_slice(
-            format!(
-                "Content-Disposition: form-data; name=\"{}\"\r\nContent-Type: {}\r\n\r\n",
-                p.name, p.content_type
-            )
-            .as_bytes(),
+            format!("Content-Disposition: form-data; name=\"{name}\"\r\n").as_bytes(),
         );
-        body.extend_from_slice(&p.body);
+        if let Some(ct) = content_type {
+            body.extend_from_slice(format!("Content-Type: {ct}\r\n").as_bytes());
+        }
+        body.extend_from_slice(b"\r\n");
+        body.extend_from_slice(bytes);
         body.extend_from_slice(b"\r\n");
     }
     body.extend_from_slice(format!("--{boundary}--\r\n").as_bytes());
-    Ok(Multipart { boundary, body })
+    body
 }
 
 /// Parses a body built by [`build`] (for tests and fake servers): `(name, content type,

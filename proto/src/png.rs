@@ -8,17 +8,28 @@
 /// every camera before and after every pick and place, so the default cost more CPU than the
 /// server's segmentation.
 pub fn encode_png(img: &image::RgbImage) -> Vec<u8> {
+    encode_raw(
+        img.as_raw(),
+        img.width(),
+        img.height(),
+        image::ExtendedColorType::Rgb8,
+    )
+}
+
+/// Raw `width`×`height` pixels of `color` (masks are `L8`) as PNG with [`encode_png`]'s
+/// settings. Panics if `data` does not hold exactly that many pixels (a caller's bug).
+pub fn encode_raw(
+    data: &[u8],
+    width: u32,
+    height: u32,
+    color: image::ExtendedColorType,
+) -> Vec<u8> {
     use image::ImageEncoder;
     use image::codecs::png::{CompressionType, FilterType, PngEncoder};
     let mut out = Vec::new();
     PngEncoder::new_with_quality(&mut out, CompressionType::Fast, FilterType::Adaptive)
-        .write_image(
-            img.as_raw(),
-            img.width(),
-            img.height(),
-            image::ExtendedColorType::Rgb8,
-        )
-        .expect("PNG encoding into memory cannot fail; this is a bug");
+        .write_image(data, width, height, color)
+        .expect("PNG encoding of a correctly sized buffer into memory cannot fail; this is a bug");
     out
 }
 

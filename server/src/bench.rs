@@ -97,7 +97,7 @@ async fn bench(args: BenchIngestArgs) -> anyhow::Result<()> {
     let (url, server) = match &args.url {
         Some(u) => (u.trim_end_matches('/').to_string(), None),
         None => {
-            let mut cfg = ServerConfig::for_tests(tmp.join("data"));
+            let mut cfg = ServerConfig::defaults(tmp.join("data"));
             cfg.ingest_queue = args.concurrency * 4 + 16;
             let app = Application::build(cfg).await?;
             let url = format!("http://{}", app.addr());

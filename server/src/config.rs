@@ -175,39 +175,31 @@ pub struct ServerConfig {
 }
 
 impl ServerConfig {
-    /// A configuration for tests: the given data dir, port 0, defaults elsewhere.
-    pub fn for_tests(data: impl Into<PathBuf>) -> Self {
-        ServerConfig {
-            data: data.into(),
-            addr: "127.0.0.1:0"
-                .parse()
-                .expect("literal address; this is a bug"),
-            max_body_bytes: 64 * 1024 * 1024,
-            max_image_pixels: 4096 * 4096,
-            max_segment_pixels: DEFAULT_MAX_SEGMENT_PIXELS,
-            max_cameras: 16,
-            request_timeout_secs: 60,
-            ingest_concurrency: 4,
-            ingest_queue: 64,
-            ingest_receiving: 32,
-            body_idle_secs: 10,
-            worker_tokens: Vec::new(),
-            admin_tokens: Vec::new(),
-            protect_reads: false,
-            label_config: None,
-            log_json: false,
-            model: None,
-            segment_queue: 16,
-            tract_threads: 2,
-            update_interval: 0,
-            train_steps: 300,
-            train_batch: 32,
-            train_loss: "rsl".into(),
-            train_preset: "fast".into(),
-            validation_coco: None,
-            max_ap_drop: 0.05,
-            validation_images: 0,
+    /// The configuration `commonfate serve --data DATA --addr 127.0.0.1:0` starts with: every
+    /// other setting is the flag's own default, read from the clap definitions above (the one
+    /// place defaults are written), with no `COMMONFATE_*` variable consulted — an in-process
+    /// server (demo, benches, tests) is not configured by the caller's environment.
+    pub fn defaults(data: impl Into<PathBuf>) -> Self {
+        use clap::{CommandFactory, FromArgMatches, Parser};
+        #[derive(Parser)]
+        struct Flags {
+            #[command(flatten)]
+            config: ServerConfig,
         }
+        let data: PathBuf = data.into();
+        let matches = Flags::command()
+            .mut_args(|arg| arg.env(None))
+            .try_get_matches_from([
+                std::ffi::OsStr::new("commonfate-server"),
+                std::ffi::OsStr::new("--addr"),
+                std::ffi::OsStr::new("127.0.0.1:0"),
+                std::ffi::OsStr::new("--data"),
+                data.as_os_str(),
+            ])
+            .expect("the server's own defaults parse; this is a bug");
+        Flags::from_arg_matches(&matches)
+            .expect("the server's own defaults parse; this is a bug")
+            .config
     }
 
     /// Loads the labeling parameters (`--label-config`), or the defaults.
@@ -228,6 +220,26 @@ mod tests {
     struct Wrap {
         #[command(flatten)]
         cfg: ServerConfig,
+    }
+
+    #[test]
+    fn defaults_are_the_flags_defaults() {
+        let d = ServerConfig::defaults("/tmp/x");
+        assert_eq!(d.data, PathBuf::from("/tmp/x"));
+        assert_eq!(d.addr.port(), 0);
+        assert_eq!(
+            (d.max_body_bytes, d.max_image_pixels, d.max_segment_pixels),
+            (64 * 1024 * 1024, 4096 * 4096, DEFAULT_MAX_SEGMENT_PIXELS)
+        );
+        assert_eq!(
+            (d.ingest_concurrency, d.ingest_queue, d.body_idle_secs),
+            (4, 64, 10)
+        );
+        assert_eq!(
+            (d.train_loss.as_str(), d.train_preset.as_str()),
+            ("rsl", "fast")
+        );
+        assert!(d.worker_tokens.is_empty() && d.admin_tokens.is_empty() && d.model.is_none());
     }
 
     #[test]

@@ -10,14 +10,14 @@
 //! [`Parsed::label`] does the decoding and labeling.
 
 use std::collections::BTreeMap;
-use std::io::Cursor;
 
 use axum::body::Bytes;
 use commonfate_proto::mask::Mask;
 use commonfate_proto::wire::InteractionMeta;
-use image::{ImageFormat, ImageReader, RgbImage};
+use image::{ImageFormat, RgbImage};
 use sha2::{Digest, Sha256};
 
+use crate::imageio::{self, DecodeError, PixelLimits};
 use crate::label::{self, Example, LabelConfig};
 use crate::store::{NewInteraction, NewLabel, NewView, sha256_hex};
 
@@ -360,39 +360,32 @@ impl Parsed {
 }
 
 fn decode(p: &ImagePart, limits: &IngestLimits) -> Result<RgbImage, IngestError> {
-    let invalid = |e: image::ImageError| IngestError::InvalidImage {
-        part: p.name.clone(),
-        message: e.to_string(),
+    let pixel_limits = PixelLimits {
+        max_pixels: limits.max_image_pixels,
+        min_side: MIN_IMAGE_SIDE,
     };
-    // The header is read first so a decompression bomb is refused before any allocation.
-    let (width, height) = ImageReader::with_format(Cursor::new(&p.bytes[..]), p.format)
-        .into_dimensions()
-        .map_err(invalid)?;
-    if width < MIN_IMAGE_SIDE || height < MIN_IMAGE_SIDE {
-        return Err(IngestError::ImageTooSmall {
+    imageio::decode(&p.bytes, p.format, &pixel_limits).map_err(|e| match e {
+        DecodeError::Undecodable(message) => IngestError::InvalidImage {
+            part: p.name.clone(),
+            message,
+        },
+        DecodeError::TooSmall { width, height, min } => IngestError::ImageTooSmall {
             part: p.name.clone(),
             width,
             height,
-            min: MIN_IMAGE_SIDE,
-        });
-    }
-    if u64::from(width) * u64::from(height) > limits.max_image_pixels {
-        return Err(IngestError::ImageTooLarge {
+            min,
+        },
+        DecodeError::TooLarge {
+            width,
+            height,
+            limit,
+        } => IngestError::ImageTooLarge {
             part: p.name.clone(),
             width,
             height,
-            limit: limits.max_image_pixels,
-        });
-    }
-    let mut reader = ImageReader::with_format(Cursor::new(&p.bytes[..]), p.format);
-    let mut lim = image::Limits::default();
-    lim.max_image_width = Some(width);
-    lim.max_image_height = Some(height);
-    // RGBA16 of the declared size is the largest buffer a decoder may legitimately need.
-    lim.max_alloc = Some(u64::from(width) * u64::from(height) * 8 + (1 << 20));
-    reader.limits(lim);
-    let img = reader.decode().map_err(invalid)?;
-    Ok(img.into_rgb8())
+            limit,
+        },
+    })
 }
 
 /// The stored form of one example: mask as RLE, bbox and a PNG blob (when a component was
@@ -442,23 +435,12 @@ pub fn mask_png(mask: &Mask) -> Vec<u8> {
         .iter()
         .map(|&v| if v != 0 { 255 } else { 0 })
         .collect();
-    encode_png(
+    commonfate_proto::png::encode_raw(
         &data,
         mask.width(),
         mask.height(),
         image::ExtendedColorType::L8,
     )
-}
-
-/// Encodes raw pixels as PNG with fast settings (masks and overlays are regenerated cheaply).
-pub fn encode_png(data: &[u8], w: u32, h: u32, color: image::ExtendedColorType) -> Vec<u8> {
-    use image::ImageEncoder;
-    use image::codecs::png::{CompressionType, FilterType, PngEncoder};
-    let mut out = Vec::new();
-    PngEncoder::new_with_quality(&mut out, CompressionType::Fast, FilterType::Adaptive)
-        .write_image(data, w, h, color)
-        .expect("encoding into a Vec cannot fail for a correctly sized buffer; this is a bug");
-    out
 }
 
 #[cfg(test)]

@@ -10,6 +10,7 @@ pub mod engine;
 pub mod error;
 pub mod export;
 pub mod http;
+pub mod imageio;
 pub mod ingest;
 pub mod label;
 pub mod models;

@@ -305,9 +305,11 @@ impl Scheduler {
                 let bytes = blobs
                     .get(&r.image_sha256)?
                     .with_context(|| format!("image blob {} is missing", r.image_sha256))?;
-                let rgb = image::load_from_memory(&bytes)
-                    .with_context(|| format!("decoding the image of label {}", r.label.id))?
-                    .to_rgb8();
+                // The stored view's size is the most its image may declare.
+                let stored_limits =
+                    crate::imageio::PixelLimits::at_most(u64::from(r.width) * u64::from(r.height));
+                let rgb = crate::imageio::decode_sniffed(&bytes, &stored_limits)
+                    .with_context(|| format!("decoding the image of label {}", r.label.id))?;
                 if let Some(w) = r.negative_window {
                     images.push(TrainImage::background(
                         format!("label-{}", r.label.id),

@@ -47,15 +47,8 @@ fn add_noise(img: &mut RgbImage, sigma: f64, rng: &mut ChaCha8Rng) {
     }
 }
 
-/// Encodes an RGB image as PNG (fast settings).
-pub fn png(img: &RgbImage) -> Vec<u8> {
-    crate::ingest::encode_png(
-        img.as_raw(),
-        img.width(),
-        img.height(),
-        image::ExtendedColorType::Rgb8,
-    )
-}
+/// Encodes an RGB image as PNG (the project's frame settings).
+pub use commonfate_proto::png::encode_png as png;
 
 impl SynthInteraction {
     /// A deterministic interaction from `seed` with `cameras` views of `w`×`h`.
@@ -146,24 +139,13 @@ impl SynthInteraction {
     }
 }
 
-/// A `multipart/form-data` body of `parts` `(name, content type, bytes)` with `boundary`.
+/// A `multipart/form-data` body of `parts` `(name, content type, bytes)` with `boundary`
+/// (the project's one writer, unchecked: [`commonfate_proto::multipart::write_body`]).
 pub fn multipart_body(parts: &[(String, Option<&str>, Vec<u8>)], boundary: &str) -> Vec<u8> {
-    let mut body = Vec::new();
-    for (name, ct, bytes) in parts {
-        body.extend_from_slice(format!("--{boundary}\r\n").as_bytes());
-        body.extend_from_slice(
-            format!("Content-Disposition: form-data; name=\"{name}\"; filename=\"{name}\"\r\n")
-                .as_bytes(),
-        );
-        if let Some(ct) = ct {
-            body.extend_from_slice(format!("Content-Type: {ct}\r\n").as_bytes());
-        }
-        body.extend_from_slice(b"\r\n");
-        body.extend_from_slice(bytes);
-        body.extend_from_slice(b"\r\n");
-    }
-    body.extend_from_slice(format!("--{boundary}--\r\n").as_bytes());
-    body
+    commonfate_proto::multipart::write_body(
+        parts.iter().map(|(n, ct, b)| (n.as_str(), *ct, &b[..])),
+        boundary,
+    )
 }
 
 fn crc32(data: &[u8]) -> u32 {
@@ -186,16 +168,43 @@ fn crc32(data: &[u8]) -> u32 {
 /// re-encoding.
 pub fn png_with_nonce(png: &[u8], nonce: u64) -> Vec<u8> {
     const IHDR_END: usize = 8 + 4 + 4 + 13 + 4;
-    let mut text = b"tEXt".to_vec();
-    text.extend_from_slice(b"commonfate-nonce\0");
+    let mut text = b"commonfate-nonce\0".to_vec();
     text.extend_from_slice(nonce.to_string().as_bytes());
-    let mut out = Vec::with_capacity(png.len() + text.len() + 8);
+    let mut out = Vec::with_capacity(png.len() + text.len() + 12);
     out.extend_from_slice(&png[..IHDR_END]);
-    out.extend_from_slice(&((text.len() - 4) as u32).to_be_bytes());
-    out.extend_from_slice(&text);
-    out.extend_from_slice(&crc32(&text).to_be_bytes());
+    png_chunk(&mut out, b"tEXt", &text);
     out.extend_from_slice(&png[IHDR_END..]);
     out
+}
+
+/// A well-formed PNG of under 100 bytes (signature, IHDR, one tiny IDAT, IEND) whose header
+/// declares `width`×`height` RGB pixels: a decompression bomb when the size is large, and a
+/// truncated image for any size (its IDAT holds no pixel data).
+pub fn png_declaring(width: u32, height: u32) -> Vec<u8> {
+    let mut out = b"\x89PNG\r\n\x1a\n".to_vec();
+    let mut ihdr = Vec::with_capacity(13);
+    ihdr.extend_from_slice(&width.to_be_bytes());
+    ihdr.extend_from_slice(&height.to_be_bytes());
+    ihdr.extend_from_slice(&[8, 2, 0, 0, 0]); // 8-bit RGB, deflate, no filter, no interlace
+    png_chunk(&mut out, b"IHDR", &ihdr);
+    // A zlib stream of one empty stored block.
+    png_chunk(
+        &mut out,
+        b"IDAT",
+        &[0x78, 0x01, 0x01, 0x00, 0x00, 0xff, 0xff, 0, 0, 0, 1],
+    );
+    png_chunk(&mut out, b"IEND", &[]);
+    out
+}
+
+/// Appends one PNG chunk (length, type, data, CRC over type and data).
+fn png_chunk(out: &mut Vec<u8>, kind: &[u8; 4], data: &[u8]) {
+    out.extend_from_slice(&(data.len() as u32).to_be_bytes());
+    let start = out.len();
+    out.extend_from_slice(kind);
+    out.extend_from_slice(data);
+    let crc = crc32(&out[start..]);
+    out.extend_from_slice(&crc.to_be_bytes());
 }
 
 #[cfg(test)]

@@ -10,7 +10,7 @@
 pub mod cli_work;
 pub mod client;
 pub mod daemon;
-pub mod multipart;
+pub use commonfate_proto::multipart;
 pub mod policy;
 pub mod robot;
 pub mod spool;

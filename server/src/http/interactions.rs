@@ -507,8 +507,15 @@ fn image_response(bytes: Vec<u8>) -> Response {
 }
 
 /// The image with the mask tinted green and a red cross at `point`.
-fn overlay_png(base: &[u8], mask: &Mask, point: [f64; 2]) -> Result<Vec<u8>, image::ImageError> {
-    let mut img = image::load_from_memory(base)?.into_rgb8();
+fn overlay_png(
+    base: &[u8],
+    mask: &Mask,
+    point: [f64; 2],
+) -> Result<Vec<u8>, crate::imageio::DecodeError> {
+    // The stored view's own size is the most its image may declare.
+    let limits =
+        crate::imageio::PixelLimits::at_most(u64::from(mask.width()) * u64::from(mask.height()));
+    let mut img = crate::imageio::decode_sniffed(base, &limits)?;
     let (w, h) = img.dimensions();
     for y in 0..h.min(mask.height()) {
         for x in 0..w.min(mask.width()) {
@@ -526,7 +533,7 @@ fn overlay_png(base: &[u8], mask: &Mask, point: [f64; 2]) -> Result<Vec<u8>, ima
             }
         }
     }
-    Ok(crate::ingest::encode_png(
+    Ok(commonfate_proto::png::encode_raw(
         img.as_raw(),
         w,
         h,

@@ -13,6 +13,7 @@ use utoipa::IntoParams;
 use crate::error::ApiError;
 use crate::http::auth::WorkerAccess;
 use crate::http::{AppState, ErrorDoc};
+use crate::imageio::{self, DecodeError, PixelLimits};
 
 /// Routes of this resource.
 pub fn router() -> Router<AppState> {
@@ -67,18 +68,8 @@ fn media_type(headers: &HeaderMap) -> Result<image::ImageFormat, ApiError> {
     }
 }
 
-/// The image size from the body's header, without decoding pixels.
-fn dimensions(body: &[u8], format: image::ImageFormat) -> Result<(u32, u32), ApiError> {
-    image::ImageReader::with_format(std::io::Cursor::new(body), format)
-        .into_dimensions()
-        .map_err(|e| ApiError::Unprocessable(format!("undecodable image: {e}")))
-}
-
-/// Decodes the body (its size already checked against the limits).
-fn decode(body: &[u8], format: image::ImageFormat) -> Result<image::RgbImage, ApiError> {
-    let img = image::load_from_memory_with_format(body, format)
-        .map_err(|e| ApiError::Unprocessable(format!("undecodable image: {e}")))?;
-    Ok(img.to_rgb8())
+fn unprocessable(e: DecodeError) -> ApiError {
+    ApiError::Unprocessable(format!("image: {e}"))
 }
 
 /// Hypotheses of one proposal set, in the wire form.
@@ -141,13 +132,8 @@ pub async fn segment(
         ..defaults
     };
     // The work is bounded before any pixel is decoded: the header gives the size.
-    let (w, h) = dimensions(&body, format)?;
-    let max_pixels = state.config.max_image_pixels;
-    if u64::from(w) * u64::from(h) > max_pixels {
-        return Err(ApiError::Unprocessable(format!(
-            "image is {w}×{h}, over the limit of {max_pixels} pixels"
-        )));
-    }
+    let limits = PixelLimits::at_most(state.config.max_image_pixels);
+    let (w, h) = imageio::dimensions(&body, format, &limits).map_err(unprocessable)?;
     let work = model.engine.scan_pixels(w, h, &options);
     let budget = state.config.max_segment_pixels;
     if work > budget {
@@ -161,9 +147,10 @@ pub async fn segment(
         )));
     }
     drop(model);
-    let img = tokio::task::spawn_blocking(move || decode(&body, format))
+    let img = tokio::task::spawn_blocking(move || imageio::decode(&body, format, &limits))
         .await
-        .map_err(|e| ApiError::Internal(anyhow::anyhow!("decoding panicked: {e}")))??;
+        .map_err(|e| ApiError::Internal(anyhow::anyhow!("decoding panicked: {e}")))?
+        .map_err(unprocessable)?;
     let (width, height) = img.dimensions();
     let started = std::time::Instant::now();
     let out = state.engine.segment(img, options).await?;

@@ -239,6 +239,33 @@ async fn segment_work_is_bounded_before_decoding() {
 }
 
 #[tokio::test]
+async fn segment_refuses_a_decompression_bomb_from_its_header() {
+    // 87 bytes declaring 100,000 × 100,000 RGB pixels (30 GB decoded): refused from the
+    // header, before a decoder or a pixel buffer exists.
+    let (app, _m) = with_model(|_| {}).await;
+    let bomb = crate::synth::png_declaring(100_000, 100_000);
+    assert!(bomb.len() < 100, "{} bytes", bomb.len());
+    let started = std::time::Instant::now();
+    let (s, v, _) = segment(&app, "", "image/png", bomb).await;
+    assert_eq!(
+        (s, error_code(&v)),
+        (StatusCode::UNPROCESSABLE_ENTITY, "unprocessable"),
+        "{v}"
+    );
+    let message = v["error"]["message"].as_str().unwrap();
+    assert!(message.contains("100000x100000 exceeds the limit"), "{v}");
+    assert!(started.elapsed().as_secs_f64() < 1.0);
+    // Inside the limits, a header without the pixel data behind it is 422, not a 500.
+    let (s, v, _) = segment(&app, "", "image/png", crate::synth::png_declaring(64, 64)).await;
+    assert_eq!(
+        (s, error_code(&v)),
+        (StatusCode::UNPROCESSABLE_ENTITY, "unprocessable"),
+        "{v}"
+    );
+    assert_eq!(app.state.engine.computed(), 0);
+}
+
+#[tokio::test]
 async fn segment_needs_a_worker_token_when_auth_is_on() {
     let (app, _m) = with_model(|c| {
         c.worker_tokens = vec![Secret::new("w")];

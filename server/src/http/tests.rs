@@ -28,7 +28,7 @@ pub(crate) struct TestApp {
 impl TestApp {
     pub(crate) async fn new(tweak: impl FnOnce(&mut ServerConfig)) -> TestApp {
         let dir = tempfile::tempdir().unwrap();
-        let mut cfg = ServerConfig::for_tests(dir.path());
+        let mut cfg = ServerConfig::defaults(dir.path());
         tweak(&mut cfg);
         let store = Store::open(dir.path()).await.unwrap();
         TestApp {
