@@ -11,7 +11,7 @@ use std::time::{Duration, Instant};
 use anyhow::Context;
 use clap::Args;
 use commonfate_server::config::ServerConfig;
-use commonfate_server::startup::Application;
+use commonfate_server::startup::InProcessServer;
 use commonfate_server::synth::{SynthInteraction, multipart_body, png};
 use commonfate_sim::dataset::{DatasetSpec, Preset, sample};
 use tokio::io::AsyncWriteExt;
@@ -76,13 +76,8 @@ async fn bench(a: BenchAbuseArgs) -> anyhow::Result<()> {
     commonfate_model::train::write_untrained(&model, &net, 0)?;
     let mut cfg = ServerConfig::defaults(tmp.path().join("data"));
     cfg.model = Some(model);
-    let app = Application::build(cfg.clone()).await?;
-    let base = format!("http://{}", app.addr());
-    let addr = app.addr();
-    let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
-    let server = tokio::spawn(app.run_until(async {
-        let _ = stop_rx.await;
-    }));
+    let server = InProcessServer::start(cfg.clone()).await?;
+    let (base, addr) = (server.url.clone(), server.addr);
 
     let spec = DatasetSpec {
         count: 4,
@@ -232,8 +227,7 @@ async fn bench(a: BenchAbuseArgs) -> anyhow::Result<()> {
         .and_then(|l| l.split_whitespace().last())
         .and_then(|v| v.parse().ok())
         .unwrap_or(0.0);
-    let _ = stop_tx.send(());
-    server.await??;
+    server.stop().await?;
 
     println!(
         "| normal traffic | idle: n, p50, p95 | under abuse: n, p50, p95 | p95 ratio (target ≤ 2) |"

@@ -10,7 +10,7 @@ use clap::{Args, Subcommand};
 use commonfate_model::proposals::{ProposalEngine, ProposalOptions};
 use commonfate_model::runtime::RuntimeOptions;
 use commonfate_server::config::ServerConfig;
-use commonfate_server::startup::Application;
+use commonfate_server::startup::InProcessServer;
 use commonfate_sim::dataset::{DatasetSpec, Preset, sample};
 
 /// Benchmarks.
@@ -161,12 +161,8 @@ fn segment(a: BenchSegmentArgs) -> anyhow::Result<()> {
     cfg.model = Some(model.clone());
     cfg.tract_threads = a.threads;
     cfg.segment_queue = 64;
-    let app = rt.block_on(Application::build(cfg))?;
-    let url = format!("http://{}/segment", app.addr());
-    let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
-    let server = rt.spawn(app.run_until(async {
-        let _ = stop_rx.await;
-    }));
+    let server = rt.block_on(InProcessServer::start(cfg))?;
+    let url = format!("{}/segment", server.url);
     let client = reqwest::Client::new();
     let mut rows = Vec::new();
     for &c in &a.clients {
@@ -214,8 +210,7 @@ fn segment(a: BenchSegmentArgs) -> anyhow::Result<()> {
             sorted.len() as f64 / wall,
         ));
     }
-    let _ = stop_tx.send(());
-    rt.block_on(server)??;
+    rt.block_on(server.stop())?;
 
     // onnxruntime on the same graphs and sizes.
     let batches = masks_run.div_ceil(opts.mask_batch).max(1);

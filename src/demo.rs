@@ -17,14 +17,12 @@ use commonfate_model::runtime::RuntimeOptions;
 use commonfate_proto::coco::{CocoDataset, CocoResult};
 use commonfate_proto::wire::SegmentQuery;
 use commonfate_server::config::ServerConfig;
-use commonfate_server::startup::Application;
+use commonfate_server::startup::InProcessServer;
+
+use crate::harness::{self, SimWorker};
 use commonfate_sim::WorldConfig;
 use commonfate_sim::dataset::{DatasetSpec, Preset, write_dataset};
 use commonfate_sim::passive::{PassiveSpec, record_passive};
-use commonfate_worker::client::{Client, ClientConfig};
-use commonfate_worker::daemon::{Daemon, DaemonConfig};
-use commonfate_worker::robot::SimRobot;
-use commonfate_worker::spool::Spool;
 use indicatif::{MultiProgress, ProgressBar, ProgressStyle};
 use serde::Serialize;
 
@@ -424,13 +422,8 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
     cfg.train_loss = args.loss.clone();
     cfg.train_preset = args.preset.clone();
     cfg.request_timeout_secs = 600;
-    let app = rt.block_on(Application::build(cfg))?;
-    let url = format!("http://{}", app.addr());
-    let state = app.state().clone();
-    let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
-    let server = rt.spawn(app.run_until(async {
-        let _ = stop_rx.await;
-    }));
+    let server = rt.block_on(InProcessServer::start(cfg))?;
+    let (url, state) = (server.url.clone(), server.state.clone());
 
     // 4. The robots, in rounds: each round is `--update-interval` interactions; then the
     // robots wait while the server retrains on them and the new version is evaluated
@@ -464,39 +457,20 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
     for k in 0..args.workers {
         let (quota_tx, quota_rx) = std::sync::mpsc::channel::<u64>();
         quotas.push(quota_tx);
-        let (url, spool_dir, done, segment_query, world) = (
-            url.clone(),
-            args.out.join(format!("spool-{k}")),
-            done_tx.clone(),
-            segment_query.clone(),
-            world.clone(),
-        );
-        let seed = args.seed * 1000 + k as u64;
+        let robot = SimWorker {
+            world: world.clone(),
+            segment: segment_query.clone(),
+            interactions: Some(0),
+            ..SimWorker::numbered(k, args.seed, args.out.join(format!("spool-{k}")))
+        };
+        let (url, done) = (url.clone(), done_tx.clone());
         workers.push(std::thread::spawn(move || -> anyhow::Result<()> {
-            let robot = SimRobot::new(format!("sim-{k}"), world, seed, 4)?;
-            let mut cc = ClientConfig::new(url, None);
-            cc.segment = segment_query;
-            let client = Client::new(cc);
-            let spool = Spool::open(&spool_dir)?;
-            let config = DaemonConfig {
-                interactions: Some(0),
-                seed,
-                ..DaemonConfig::default()
-            };
-            let mut d = Daemon::new(robot, client, spool, config)?;
-            d.preflight(Duration::from_secs(30))?;
+            let mut d = robot.daemon(&url)?;
             // Each message raises this robot's total; the round ends when it is reached
             // and uploaded.
             for total in quota_rx {
                 d.set_quota(Some(total));
-                let r = d
-                    .run(
-                        Duration::from_millis(200),
-                        Duration::from_secs(10),
-                        |_, _| {},
-                    )
-                    .map(|_| ())
-                    .map_err(anyhow::Error::from);
+                let r = harness::run_to_quota(&mut d);
                 let failed = r.is_err();
                 let _ = done.send(r);
                 if failed {
@@ -517,10 +491,6 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
     let mut evaluated: Vec<(String, Evaluated)> = Vec::new();
     let registry = state.registry.clone();
     let store = state.store.clone();
-    let share = |total: u64, k: usize| -> u64 {
-        let n = args.workers as u64;
-        total / n + u64::from((k as u64) < total % n)
-    };
     let mut target = 0u64;
     loop {
         // Evaluate what is new first (the pretrained model before the first round).
@@ -572,7 +542,7 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
         target = (target + round).min(args.interactions);
         status.set_message(format!("robots working; latest {latest}"));
         for (k, q) in quotas.iter().enumerate() {
-            q.send(share(target, k))
+            q.send(harness::share(target, k, args.workers))
                 .map_err(|_| anyhow::anyhow!("worker {k} stopped"))?;
         }
         let mut finished = 0;
@@ -625,8 +595,7 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
         })
         .collect();
     let training = serde_json::to_value(rt.block_on(store.list_training_runs(1000))?)?;
-    let _ = stop_tx.send(());
-    rt.block_on(server).context("server task")??;
+    rt.block_on(server.stop())?;
 
     let report = DemoReport {
         args: serde_json::json!({

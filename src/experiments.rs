@@ -34,13 +34,11 @@ use commonfate_model::train::{RunOptions, TrainConfig};
 use commonfate_proto::coco::{CocoDataset, CocoResult, OBJECT_CATEGORY_ID};
 use commonfate_server::config::ServerConfig;
 use commonfate_server::http::dataset::CocoSelection;
-use commonfate_server::startup::Application;
+use commonfate_server::startup::InProcessServer;
+
+use crate::harness::{self, SimWorker};
 use commonfate_sim::Split;
-use commonfate_sim::WorldConfig;
 use commonfate_sim::dataset::{DatasetSpec, write_dataset};
-use commonfate_worker::client::{Client, ClientConfig};
-use commonfate_worker::daemon::{Daemon, DaemonConfig};
-use commonfate_worker::robot::SimRobot;
 use indicatif::{ProgressBar, ProgressStyle};
 use serde::Serialize;
 
@@ -417,36 +415,17 @@ fn collect(
     cfg.model = Some(model.to_path_buf());
     cfg.update_interval = 0;
     cfg.request_timeout_secs = 600;
-    let app = rt.block_on(Application::build(cfg))?;
-    let url = format!("http://{}", app.addr());
-    let state = app.state().clone();
-    let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
-    let server = rt.spawn(app.run_until(async {
-        let _ = stop_rx.await;
-    }));
-    let n = args.workers as u64;
+    let server = rt.block_on(InProcessServer::start(cfg))?;
+    let (url, state) = (server.url.clone(), server.state.clone());
     let mut workers = Vec::new();
     for k in 0..args.workers {
-        let share = args.interactions / n + u64::from((k as u64) < args.interactions % n);
-        let (url, spool_dir) = (url.clone(), root.join(format!("spool-{k}")));
-        let wseed = seed * 1000 + k as u64;
+        let robot = SimWorker {
+            interactions: Some(harness::share(args.interactions, k, args.workers)),
+            ..SimWorker::numbered(k, seed, root.join(format!("spool-{k}")))
+        };
+        let url = url.clone();
         workers.push(std::thread::spawn(move || -> anyhow::Result<()> {
-            let robot = SimRobot::new(format!("sim-{k}"), WorldConfig::default(), wseed, 4)?;
-            let client = Client::new(ClientConfig::new(url, None));
-            let spool = commonfate_worker::spool::Spool::open(&spool_dir)?;
-            let config = DaemonConfig {
-                interactions: Some(share),
-                seed: wseed,
-                ..DaemonConfig::default()
-            };
-            let mut d = Daemon::new(robot, client, spool, config)?;
-            d.preflight(Duration::from_secs(30))?;
-            d.run(
-                Duration::from_millis(200),
-                Duration::from_secs(10),
-                |_, _| {},
-            )?;
-            Ok(())
+            harness::run_to_quota(&mut robot.daemon(&url)?)
         }));
     }
     let store = state.store.clone();
@@ -470,8 +449,7 @@ fn collect(
         out,
         &CocoSelection::default(),
     ))?;
-    let _ = stop_tx.send(());
-    rt.block_on(server).context("server task")??;
+    rt.block_on(server.stop())?;
     if ds.images.is_empty() {
         anyhow::bail!(
             "seed {seed}: the robots' {interactions} interactions gave no positive label"

@@ -8,6 +8,7 @@ mod collect;
 mod curve;
 mod demo;
 mod experiments;
+mod harness;
 mod rearrange;
 mod report;
 

@@ -20,15 +20,9 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::time::{Duration, Instant};
 
-fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port()
-}
-
-fn start_server(data: &Path, model: &Path, port: u16) -> Child {
+/// Starts the server on `port` (0: a port the kernel picks, reported by the server) and
+/// returns it with the port it listens on.
+fn start_server(data: &Path, model: &Path, port: u16) -> (Child, u16) {
     let (child, addr) = common::spawn_server(
         Command::new(env!("CARGO_BIN_EXE_commonfate"))
             .args(["serve", "--data"])
@@ -39,8 +33,12 @@ fn start_server(data: &Path, model: &Path, port: u16) -> Child {
             .args(["--update-interval", "50", "--train-preset", "tiny"])
             .args(["--train-steps", "4", "--train-batch", "8"]),
     );
-    assert_eq!(addr, format!("127.0.0.1:{port}"));
-    child
+    let bound: u16 = addr
+        .rsplit_once(':')
+        .and_then(|(_, p)| p.parse().ok())
+        .unwrap_or_else(|| panic!("server address {addr}"));
+    assert!(port == 0 || bound == port, "asked for {port}, got {addr}");
+    (child, bound)
 }
 
 fn start_worker(port: u16, seed: u64, n: u64, spool: &Path) -> Child {
@@ -117,8 +115,8 @@ fn two_sim_workers_retrain_and_survive_sigkill_of_server_and_worker() {
         0,
     )
     .unwrap();
-    let port = free_port();
-    let mut server = start_server(&data, &model, port);
+    // The first start takes any free port; the restart after SIGKILL asks for the same one.
+    let (mut server, port) = start_server(&data, &model, 0);
     let spools = [dir.path().join("spool-1"), dir.path().join("spool-2")];
     let mut w1 = start_worker(port, 1, 100, &spools[0]);
     let mut w2 = start_worker(port, 2, 100, &spools[1]);
@@ -170,7 +168,7 @@ fn two_sim_workers_retrain_and_survive_sigkill_of_server_and_worker() {
     server.kill().unwrap();
     server.wait().unwrap();
     std::thread::sleep(Duration::from_millis(500));
-    let mut server = start_server(&data, &model, port);
+    let (mut server, _) = start_server(&data, &model, port);
     wait_until("100 stored interactions", limit, || stored(port) >= 100);
     w1.kill().unwrap();
     w1.wait().unwrap();

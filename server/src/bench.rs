@@ -13,7 +13,7 @@ use clap::Args;
 
 use crate::config::ServerConfig;
 use crate::label::{LabelConfig, label_camera};
-use crate::startup::Application;
+use crate::startup::InProcessServer;
 use crate::synth::{SynthInteraction, multipart_body, png_with_nonce};
 
 /// Arguments of `commonfate bench ingest`.
@@ -99,13 +99,8 @@ async fn bench(args: BenchIngestArgs) -> anyhow::Result<()> {
         None => {
             let mut cfg = ServerConfig::defaults(tmp.join("data"));
             cfg.ingest_queue = args.concurrency * 4 + 16;
-            let app = Application::build(cfg).await?;
-            let url = format!("http://{}", app.addr());
-            let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
-            let handle = tokio::spawn(app.run_until(async move {
-                let _ = stop_rx.await;
-            }));
-            (url, Some((stop_tx, handle)))
+            let server = InProcessServer::start(cfg).await?;
+            (server.url.clone(), Some(server))
         }
     };
     let client = reqwest::Client::builder()
@@ -179,9 +174,8 @@ async fn bench(args: BenchIngestArgs) -> anyhow::Result<()> {
         body_bytes += b;
     }
     let secs = started.elapsed().as_secs_f64();
-    if let Some((stop, handle)) = server {
-        let _ = stop.send(());
-        handle.await??;
+    if let Some(server) = server {
+        server.stop().await?;
     }
     lat.sort_by(f64::total_cmp);
     let pct = |p: f64| lat[((lat.len() as f64 - 1.0) * p).round() as usize] * 1000.0;

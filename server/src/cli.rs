@@ -34,8 +34,8 @@ pub struct ExportArgs {
     #[arg(long)]
     pub camera: Option<u32>,
     /// Only `pick` or `place` examples.
-    #[arg(long, value_parser = ["pick", "place"])]
-    pub kind: Option<String>,
+    #[arg(long, value_enum)]
+    pub kind: Option<ExampleKind>,
     /// Also export negative examples (images without annotations; failed picks carry
     /// their `negative_windows`).
     #[arg(long)]
@@ -73,13 +73,7 @@ pub fn export(args: ExportArgs) -> anyhow::Result<()> {
             .with_context(|| format!("opening {}", args.data.display()))?;
         let sel = CocoSelection {
             camera: args.camera,
-            kind: args.kind.as_deref().map(|k| {
-                if k == "pick" {
-                    ExampleKind::Pick
-                } else {
-                    ExampleKind::Place
-                }
-            }),
+            kind: args.kind,
             include_negatives: args.include_negatives,
             background_windows: args.background_windows,
         };

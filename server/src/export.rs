@@ -7,15 +7,11 @@ use anyhow::Context;
 use commonfate_proto::coco::CocoDataset;
 
 use crate::http::dataset::{CocoSelection, build_dataset};
-use crate::label::ExampleKind;
 use crate::store::{ExampleRow, Store};
 
 /// File name of an example's image inside `OUT/images/`.
 pub fn export_file_name(r: &ExampleRow) -> String {
-    let stage = match r.label.kind {
-        ExampleKind::Pick => "before",
-        ExampleKind::Place => "after",
-    };
+    let stage = r.label.kind.image_stage();
     let ext = if r.media_type == "image/jpeg" {
         "jpg"
     } else {

@@ -39,6 +39,18 @@ pub enum RegistryError {
     },
 }
 
+/// Runs file-system work on tokio's blocking pool.
+async fn blocking<T: Send + 'static>(
+    f: impl FnOnce() -> Result<T, RegistryError> + Send + 'static,
+) -> Result<T, RegistryError> {
+    tokio::task::spawn_blocking(f)
+        .await
+        .map_err(|e| RegistryError::Io {
+            context: "file work on the blocking pool".into(),
+            source: std::io::Error::other(e.to_string()),
+        })?
+}
+
 fn io(context: impl Into<String>) -> impl FnOnce(std::io::Error) -> RegistryError {
     let context = context.into();
     move |source| RegistryError::Io { context, source }
@@ -149,58 +161,68 @@ impl Registry {
         src: &Path,
         reg: Registration,
     ) -> Result<(ModelVersion, LoadedModel), RegistryError> {
-        for f in REQUIRED_FILES {
-            if !src.join(f).is_file() {
-                return Err(RegistryError::Invalid(format!(
-                    "{} has no {f} (a model directory holds {})",
-                    src.display(),
-                    REQUIRED_FILES.join(", ")
-                )));
-            }
-        }
-        let config = read_config(src)?;
-        let sha = onnx_sha256(src)?;
-        std::fs::create_dir_all(&self.models_dir)
-            .map_err(io(format!("creating {}", self.models_dir.display())))?;
-        let stamp = std::time::SystemTime::now()
-            .duration_since(std::time::UNIX_EPOCH)
-            .map(|d| d.as_millis())
-            .unwrap_or(0);
-        let name = format!("{stamp}-{}", &sha[..12]);
-        let tmp = self.models_dir.join(format!(".incoming-{name}"));
-        let dest = self.models_dir.join(&name);
-        let copied = (|| -> Result<(), RegistryError> {
-            std::fs::create_dir_all(&tmp).map_err(io(format!("creating {}", tmp.display())))?;
-            for f in REQUIRED_FILES.iter().chain(OPTIONAL_FILES.iter()) {
-                let from = src.join(f);
-                if !from.is_file() {
-                    continue;
+        // File work (hashing, copying, fsync) runs on the blocking pool, not on a tokio worker.
+        let (src, models_dir) = (src.to_path_buf(), self.models_dir.clone());
+        let (config, sha, name, tmp) = blocking(move || {
+            for f in REQUIRED_FILES {
+                if !src.join(f).is_file() {
+                    return Err(RegistryError::Invalid(format!(
+                        "{} has no {f} (a model directory holds {})",
+                        src.display(),
+                        REQUIRED_FILES.join(", ")
+                    )));
                 }
-                let to = tmp.join(f);
-                std::fs::copy(&from, &to).map_err(io(format!("copying {}", from.display())))?;
-                std::fs::File::open(&to)
-                    .and_then(|f| f.sync_all())
-                    .map_err(io(format!("syncing {}", to.display())))?;
             }
-            fsync_dir(&tmp)
-        })();
-        if let Err(e) = copied {
-            let _ = std::fs::remove_dir_all(&tmp);
-            return Err(e);
-        }
+            let config = read_config(&src)?;
+            let sha = onnx_sha256(&src)?;
+            std::fs::create_dir_all(&models_dir)
+                .map_err(io(format!("creating {}", models_dir.display())))?;
+            let stamp = std::time::SystemTime::now()
+                .duration_since(std::time::UNIX_EPOCH)
+                .map(|d| d.as_millis())
+                .unwrap_or(0);
+            let name = format!("{stamp}-{}", &sha[..12]);
+            let tmp = models_dir.join(format!(".incoming-{name}"));
+            let copied = (|| -> Result<(), RegistryError> {
+                std::fs::create_dir_all(&tmp).map_err(io(format!("creating {}", tmp.display())))?;
+                for f in REQUIRED_FILES.iter().chain(OPTIONAL_FILES.iter()) {
+                    let from = src.join(f);
+                    if !from.is_file() {
+                        continue;
+                    }
+                    let to = tmp.join(f);
+                    std::fs::copy(&from, &to).map_err(io(format!("copying {}", from.display())))?;
+                    std::fs::File::open(&to)
+                        .and_then(|f| f.sync_all())
+                        .map_err(io(format!("syncing {}", to.display())))?;
+                }
+                fsync_dir(&tmp)
+            })();
+            if let Err(e) = copied {
+                let _ = std::fs::remove_dir_all(&tmp);
+                return Err(e);
+            }
+            Ok((config, sha, name, tmp))
+        })
+        .await?;
+        let dest = self.models_dir.join(&name);
         // Validate from the copy: what is registered is exactly what was probed.
         let loaded = match self.load(tmp.clone(), String::new()).await {
             Ok(l) => l,
             Err(e) => {
-                let _ = std::fs::remove_dir_all(&tmp);
+                let _ = blocking(move || Ok(std::fs::remove_dir_all(&tmp))).await;
                 return Err(e);
             }
         };
-        if let Err(e) = std::fs::rename(&tmp, &dest) {
-            let _ = std::fs::remove_dir_all(&tmp);
-            return Err(io(format!("renaming into {}", dest.display()))(e));
-        }
-        fsync_dir(&self.models_dir)?;
+        let (models_dir, into) = (self.models_dir.clone(), dest.clone());
+        blocking(move || {
+            if let Err(e) = std::fs::rename(&tmp, &into) {
+                let _ = std::fs::remove_dir_all(&tmp);
+                return Err(io(format!("renaming into {}", into.display()))(e));
+            }
+            fsync_dir(&models_dir)
+        })
+        .await?;
         let mut metrics = reg.metrics.clone();
         if let Some(m) = metrics.as_object_mut() {
             m.insert("probe_ms".into(), serde_json::json!(loaded.probe_ms));

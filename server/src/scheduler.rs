@@ -97,6 +97,22 @@ pub enum StepOutcome {
     },
 }
 
+/// What a training run that got as far as registering its model hands back: the model
+/// version it registered and how the run ends.
+#[derive(Debug)]
+struct TrainOutcome {
+    /// `Succeeded` (the version was activated) or `Rejected` (validation; kept, inactive).
+    state: RunState,
+    /// The registered version's id.
+    version_id: i64,
+    /// Its name (`vN`), for the step's report.
+    version: String,
+    /// The run's metrics, as stored with the run and the version.
+    metrics: serde_json::Value,
+    /// Why it was rejected.
+    message: Option<String>,
+}
+
 /// AP@0.5 (and @0.3) of `dir`'s model on the validation set (blocking).
 fn validate_model(
     model_dir: &Path,
@@ -239,20 +255,20 @@ impl Scheduler {
             .await;
         let _ = std::fs::remove_dir_all(&work);
         match outcome {
-            Ok((state, version, metrics, message)) => {
+            Ok(done) => {
                 self.store
                     .finish_training_run(
                         run_id,
-                        state,
-                        parse_id(&version),
-                        &metrics,
-                        message.as_deref(),
+                        done.state,
+                        Some(done.version_id),
+                        &done.metrics,
+                        done.message.as_deref(),
                     )
                     .await?;
                 Ok(StepOutcome::Ran {
                     run: run_id,
-                    state,
-                    version: Some(version),
+                    state: done.state,
+                    version: Some(done.version),
                 })
             }
             Err(e) => {
@@ -286,7 +302,7 @@ impl Scheduler {
         parent_id: Option<i64>,
         upto: i64,
         seen: i64,
-    ) -> anyhow::Result<(RunState, String, serde_json::Value, Option<String>)> {
+    ) -> anyhow::Result<TrainOutcome> {
         // Decode the examples (blocking: PNG decoding of up to MAX_EXAMPLES images).
         let blobs = self.store.blobs().clone();
         let n_rows = rows.iter().filter(|r| r.negative_window.is_none()).count();
@@ -414,12 +430,14 @@ impl Scheduler {
         if state == RunState::Succeeded {
             self.registry.activate_loaded(version.id, loaded).await?;
         }
-        Ok((state, version.version, metrics, message))
+        Ok(TrainOutcome {
+            state,
+            version_id: version.id,
+            version: version.version,
+            metrics,
+            message,
+        })
     }
-}
-
-fn parse_id(version: &str) -> Option<i64> {
-    crate::store::parse_version_name(version)
 }
 
 #[cfg(test)]

@@ -121,6 +121,49 @@ impl Application {
         tracing::info!("server stopped");
         Ok(())
     }
+
+    /// Serves on a task of the current tokio runtime until [`InProcessServer::stop`]: the
+    /// in-process server of the demo, the experiments and the benches.
+    pub fn spawn(self) -> InProcessServer {
+        let (addr, state) = (self.addr, self.state.clone());
+        let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
+        let task = tokio::spawn(self.run_until(async {
+            let _ = stopped.await;
+        }));
+        InProcessServer {
+            url: format!("http://{addr}"),
+            addr,
+            state,
+            stop,
+            task,
+        }
+    }
+}
+
+/// A server running on a task of this process ([`Application::spawn`]).
+#[derive(Debug)]
+pub struct InProcessServer {
+    /// `http://ADDR`.
+    pub url: String,
+    /// The bound address.
+    pub addr: SocketAddr,
+    /// Its state (store, registry, engine), for callers that look inside.
+    pub state: AppState,
+    stop: tokio::sync::oneshot::Sender<()>,
+    task: tokio::task::JoinHandle<anyhow::Result<()>>,
+}
+
+impl InProcessServer {
+    /// Builds the server from `config` and serves it on a task of the current runtime.
+    pub async fn start(config: ServerConfig) -> anyhow::Result<InProcessServer> {
+        Ok(Application::build(config).await?.spawn())
+    }
+
+    /// Stops accepting, finishes in-flight requests, closes the store and waits for it.
+    pub async fn stop(self) -> anyhow::Result<()> {
+        let _ = self.stop.send(());
+        self.task.await.context("the server task")?
+    }
 }
 
 async fn shutdown_signal() {

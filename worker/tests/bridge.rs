@@ -130,11 +130,9 @@ fn connect_capture_pick_place_reset_park() {
 #[test]
 fn connection_refuses_bad_bridges() {
     // Unreachable.
-    let port = std::net::TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port();
+    // Port 0 is never listening: connecting to it is refused at once, and no port is
+    // borrowed that another test could take in the meantime.
+    let port = 0;
     let e = HttpRobot::connect(BridgeConfig::new(format!("http://127.0.0.1:{port}"))).unwrap_err();
     assert!(matches!(e, RobotError::Unreachable { .. }), "{e}");
     // A singular homography.

@@ -269,11 +269,9 @@ fn a_wrong_token_stops_the_worker_and_keeps_the_spool() {
 
 #[test]
 fn an_unreachable_server_fails_the_start_up_check_after_the_patience() {
-    let port = std::net::TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port();
+    // Port 0 is never listening: connecting to it is refused at once, and no port is
+    // borrowed that another test could take in the meantime.
+    let port = 0;
     let dir = tempfile::tempdir().unwrap();
     let mut d = daemon(
         &format!("http://127.0.0.1:{port}"),
@@ -289,11 +287,9 @@ fn an_unreachable_server_fails_the_start_up_check_after_the_patience() {
 #[test]
 fn a_restarted_worker_drains_its_spool_first() {
     // The server is down: the robot keeps working and spools.
-    let port = std::net::TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port();
+    // Port 0 is never listening: connecting to it is refused at once, and no port is
+    // borrowed that another test could take in the meantime.
+    let port = 0;
     let dir = tempfile::tempdir().unwrap();
     let mut keys = Vec::new();
     {

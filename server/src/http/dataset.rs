@@ -132,10 +132,7 @@ pub fn build_dataset(
 
 /// The URL path of the image an example's mask is on.
 pub fn image_path(r: &ExampleRow) -> String {
-    let name = match r.label.kind {
-        ExampleKind::Pick => "before",
-        ExampleKind::Place => "after",
-    };
+    let name = r.label.kind.image_stage();
     format!(
         "/interactions/{}/cameras/{}/{}",
         r.label.interaction_id, r.label.camera, name
@@ -154,16 +151,12 @@ pub async fn coco(
     query: Result<Query<CocoQuery>, axum::extract::rejection::QueryRejection>,
 ) -> Result<Json<CocoDataset>, ApiError> {
     let Query(q) = query?;
-    let kind = match q.kind.as_deref() {
-        None => None,
-        Some("pick") => Some(ExampleKind::Pick),
-        Some("place") => Some(ExampleKind::Place),
-        Some(o) => {
-            return Err(ApiError::BadRequest(format!(
-                "kind must be pick or place, not {o:?}"
-            )));
-        }
-    };
+    let kind: Option<ExampleKind> = q
+        .kind
+        .as_deref()
+        .map(str::parse)
+        .transpose()
+        .map_err(|e: crate::label::UnknownName| ApiError::BadRequest(e.to_string()))?;
     let sel = CocoSelection {
         camera: q.camera,
         kind,

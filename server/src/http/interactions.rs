@@ -20,7 +20,7 @@ use crate::error::ApiError;
 use crate::http::auth::{AdminAccess, ReadAccess, WorkerAccess};
 use crate::http::{AppState, ErrorDoc, RecordDoc};
 use crate::ingest::{Parsed, Part};
-use crate::label::{ExampleKind, Outcome};
+use crate::label::ExampleKind;
 use crate::store::{Inserted, InteractionFilter};
 
 /// Routes of this resource.
@@ -314,24 +314,8 @@ pub fn parse_time(field: &str, s: &str) -> Result<u64, ApiError> {
     u64::try_from(ms).map_err(|_| ApiError::BadRequest(format!("{field}: before 1970")))
 }
 
-fn parse_outcome(s: &str) -> Result<Outcome, ApiError> {
-    match s {
-        "positive" => Ok(Outcome::Positive),
-        "negative" => Ok(Outcome::Negative),
-        o => Err(ApiError::BadRequest(format!(
-            "label must be positive or negative, not {o:?}"
-        ))),
-    }
-}
-
-fn parse_kind(s: &str) -> Result<ExampleKind, ApiError> {
-    match s {
-        "pick" => Ok(ExampleKind::Pick),
-        "place" => Ok(ExampleKind::Place),
-        o => Err(ApiError::BadRequest(format!(
-            "kind must be pick or place, not {o:?}"
-        ))),
-    }
+fn bad_name(e: crate::label::UnknownName) -> ApiError {
+    ApiError::BadRequest(e.to_string())
 }
 
 /// List interactions, newest first, with filters and cursor pagination.
@@ -353,8 +337,18 @@ pub async fn list_interactions(
         model_version: q.model_version,
         background: q.background,
         camera: q.camera,
-        outcome: q.label.as_deref().map(parse_outcome).transpose()?,
-        kind: q.kind.as_deref().map(parse_kind).transpose()?,
+        outcome: q
+            .label
+            .as_deref()
+            .map(str::parse)
+            .transpose()
+            .map_err(bad_name)?,
+        kind: q
+            .kind
+            .as_deref()
+            .map(str::parse)
+            .transpose()
+            .map_err(bad_name)?,
         since_ms: q
             .since
             .as_deref()

@@ -160,7 +160,8 @@ pub async fn upload_model(
         std::process::id(),
         rand::random::<u64>()
     ));
-    std::fs::create_dir_all(&staging)
+    tokio::fs::create_dir_all(&staging)
+        .await
         .map_err(|e| ApiError::Internal(anyhow::anyhow!("creating {}: {e}", staging.display())))?;
     // Removed however this ends: an error, the client going away mid-body, or a timeout
     // while the model loads (the load then finishes in its own task and cleans up after it).
@@ -181,7 +182,8 @@ pub async fn upload_model(
                 return Err(ApiError::BadRequest(format!("part {name:?} given twice")));
             }
             let bytes = field.bytes().await?;
-            std::fs::write(staging.join(&name), &bytes)
+            tokio::fs::write(staging.join(&name), &bytes)
+                .await
                 .map_err(|e| ApiError::Internal(anyhow::anyhow!("writing {name}: {e}")))?;
         }
         // Loading and probing run in a task of their own, so a request that times out or is
@@ -191,23 +193,9 @@ pub async fn upload_model(
         let activate = q.activate;
         tokio::spawn(async move {
             let _guard = guard;
-            let (v, loaded) = registry
-                .register_dir(
-                    &staging,
-                    Registration {
-                        source: ModelSource::Upload,
-                        parent_id: None,
-                        interactions_seen: None,
-                        data: None,
-                        metrics: serde_json::json!({}),
-                    },
-                )
-                .await?;
-            if activate {
-                registry.activate_loaded(v.id, loaded).await?;
-                return Ok(ModelVersion { active: true, ..v });
-            }
-            Ok::<_, ApiError>(v)
+            let registered = register_upload(&registry, &staging, activate).await;
+            let _ = tokio::fs::remove_dir_all(&staging).await;
+            registered
         })
         .await
         .map_err(|e| ApiError::Internal(anyhow::anyhow!("model registration panicked: {e}")))?
@@ -216,7 +204,29 @@ pub async fn upload_model(
     Ok((StatusCode::CREATED, Json(result?)))
 }
 
-/// Removes a staging directory when dropped.
+/// Registers (and with `activate` serves) the model files uploaded into `staging`.
+async fn register_upload(
+    registry: &crate::models::Registry,
+    staging: &std::path::Path,
+    activate: bool,
+) -> Result<ModelVersion, ApiError> {
+    let registration = Registration {
+        source: ModelSource::Upload,
+        parent_id: None,
+        interactions_seen: None,
+        data: None,
+        metrics: serde_json::json!({}),
+    };
+    let (v, loaded) = registry.register_dir(staging, registration).await?;
+    if activate {
+        registry.activate_loaded(v.id, loaded).await?;
+        return Ok(ModelVersion { active: true, ..v });
+    }
+    Ok(v)
+}
+
+/// Removes a staging directory when dropped: the path of a request that ends early (the
+/// normal path removes it on the blocking pool first).
 struct RemoveOnDrop(std::path::PathBuf);
 
 impl Drop for RemoveOnDrop {

@@ -518,9 +518,13 @@ async fn hot_swap_under_four_clients_fails_no_request() {
     let app = Arc::new(app);
     let stop = Arc::new(std::sync::atomic::AtomicBool::new(false));
     let swapped = Arc::new(std::sync::atomic::AtomicBool::new(false));
+    // Requests answered, and those of them sent after the swap returned.
+    let done = Arc::new(std::sync::atomic::AtomicUsize::new(0));
+    let done_after = Arc::new(std::sync::atomic::AtomicUsize::new(0));
     let mut clients = Vec::new();
     for _ in 0..4 {
         let (app, stop, swapped) = (app.clone(), stop.clone(), swapped.clone());
+        let (done, done_after) = (done.clone(), done_after.clone());
         clients.push(tokio::spawn(async move {
             let mut seen = Vec::new();
             while !stop.load(std::sync::atomic::Ordering::SeqCst) {
@@ -533,17 +537,31 @@ async fn hot_swap_under_four_clients_fails_no_request() {
                         version, "v2",
                         "a request sent after the swap returned got the old model"
                     );
+                    done_after.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
                 }
+                done.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
                 seen.push(version);
             }
             seen
         }));
     }
-    tokio::time::sleep(std::time::Duration::from_millis(300)).await;
+    // Waits on counts, not on time: the swap happens while all four clients are busy, and
+    // the test stops once requests sent after it have come back.
+    let until = |n: &Arc<std::sync::atomic::AtomicUsize>, at_least: usize| {
+        let n = n.clone();
+        async move {
+            let deadline = std::time::Instant::now() + std::time::Duration::from_secs(60);
+            while n.load(std::sync::atomic::Ordering::SeqCst) < at_least {
+                assert!(std::time::Instant::now() < deadline, "clients stalled");
+                tokio::time::sleep(std::time::Duration::from_millis(5)).await;
+            }
+        }
+    };
+    until(&done, 8).await;
     let (s, v) = post_empty(&app, "/models/v2/activate").await;
     assert_eq!(s, StatusCode::OK, "{v}");
     swapped.store(true, std::sync::atomic::Ordering::SeqCst);
-    tokio::time::sleep(std::time::Duration::from_millis(300)).await;
+    until(&done_after, 8).await;
     stop.store(true, std::sync::atomic::Ordering::SeqCst);
     let mut all = Vec::new();
     for c in clients {

@@ -160,7 +160,7 @@ fn hex(bytes: &[u8]) -> String {
 }
 
 /// Which of the two examples of a camera.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
 pub enum ExampleKind {
     /// `before` vs `lifted` at the pick pixel; mask on `before`.
@@ -175,6 +175,14 @@ impl ExampleKind {
         match self {
             ExampleKind::Pick => "pick",
             ExampleKind::Place => "place",
+        }
+    }
+
+    /// The stage of the image its mask is on: `before` for a pick, `after` for a place.
+    pub fn image_stage(self) -> &'static str {
+        match self {
+            ExampleKind::Pick => "before",
+            ExampleKind::Place => "after",
         }
     }
 }
@@ -195,6 +203,65 @@ impl Outcome {
         match self {
             Outcome::Positive => "positive",
             Outcome::Negative => "negative",
+        }
+    }
+}
+
+/// A name that is not one of an enum's lowercase names (`kind`, `label`, `reason`).
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("{field} must be {expected}, not {got:?}")]
+pub struct UnknownName {
+    /// What was being parsed.
+    pub field: &'static str,
+    /// The accepted names.
+    pub expected: &'static str,
+    /// What was given.
+    pub got: String,
+}
+
+impl std::str::FromStr for ExampleKind {
+    type Err = UnknownName;
+    fn from_str(s: &str) -> Result<Self, UnknownName> {
+        match s {
+            "pick" => Ok(ExampleKind::Pick),
+            "place" => Ok(ExampleKind::Place),
+            o => Err(UnknownName {
+                field: "kind",
+                expected: "pick or place",
+                got: o.into(),
+            }),
+        }
+    }
+}
+
+impl std::str::FromStr for Outcome {
+    type Err = UnknownName;
+    fn from_str(s: &str) -> Result<Self, UnknownName> {
+        match s {
+            "positive" => Ok(Outcome::Positive),
+            "negative" => Ok(Outcome::Negative),
+            o => Err(UnknownName {
+                field: "label",
+                expected: "positive or negative",
+                got: o.into(),
+            }),
+        }
+    }
+}
+
+impl std::str::FromStr for Reason {
+    type Err = UnknownName;
+    fn from_str(s: &str) -> Result<Self, UnknownName> {
+        match s {
+            "moved" => Ok(Reason::Moved),
+            "no_change" => Ok(Reason::NoChange),
+            "too_small" => Ok(Reason::TooSmall),
+            "scene_change" => Ok(Reason::SceneChange),
+            o => Err(UnknownName {
+                field: "reason",
+                expected: "moved, no_change, too_small or scene_change",
+                got: o.into(),
+            }),
         }
     }
 }

@@ -191,12 +191,8 @@ pub struct ExampleFilter {
     pub limit: Option<u32>,
 }
 
-fn parse_kind(s: &str) -> Result<ExampleKind, StoreError> {
-    match s {
-        "pick" => Ok(ExampleKind::Pick),
-        "place" => Ok(ExampleKind::Place),
-        o => Err(StoreError::Corrupt(format!("label kind {o:?}"))),
-    }
+fn corrupt(e: crate::label::UnknownName) -> StoreError {
+    StoreError::Corrupt(format!("stored label: {e}"))
 }
 
 /// `kind outcome reason` triples, comma separated (the labels of one interaction).
@@ -208,19 +204,12 @@ fn parse_siblings(s: &str) -> Result<Vec<(ExampleKind, Outcome, Reason)>, StoreE
             let (Some(k), Some(o), Some(r)) = (it.next(), it.next(), it.next()) else {
                 return Err(StoreError::Corrupt(format!("label triple {t:?}")));
             };
-            let reason: Reason = serde_json::from_value(serde_json::Value::String(r.into()))
-                .map_err(|e| StoreError::Corrupt(format!("label reason {r:?}: {e}")))?;
-            Ok((parse_kind(k)?, parse_outcome(o)?, reason))
+            let kind: ExampleKind = k.parse().map_err(corrupt)?;
+            let outcome: Outcome = o.parse().map_err(corrupt)?;
+            let reason: Reason = r.parse().map_err(corrupt)?;
+            Ok((kind, outcome, reason))
         })
         .collect()
-}
-
-fn parse_outcome(s: &str) -> Result<Outcome, StoreError> {
-    match s {
-        "positive" => Ok(Outcome::Positive),
-        "negative" => Ok(Outcome::Negative),
-        o => Err(StoreError::Corrupt(format!("label outcome {o:?}"))),
-    }
 }
 
 fn json_opt<T: serde::de::DeserializeOwned>(s: Option<String>) -> Result<Option<T>, StoreError> {
@@ -233,8 +222,8 @@ fn label_from_row(r: &sqlx::sqlite::SqliteRow) -> Result<LabelRow, StoreError> {
         id: r.try_get::<i64, _>("id")? as u64,
         interaction_id: r.try_get::<i64, _>("interaction_id")? as u64,
         camera: r.try_get::<i64, _>("camera")? as u32,
-        kind: parse_kind(r.try_get("kind")?)?,
-        outcome: parse_outcome(r.try_get("outcome")?)?,
+        kind: r.try_get::<&str, _>("kind")?.parse().map_err(corrupt)?,
+        outcome: r.try_get::<&str, _>("outcome")?.parse().map_err(corrupt)?,
         reason: r.try_get("reason")?,
         area: r.try_get::<i64, _>("area")? as u64,
         bbox: json_opt(r.try_get("bbox_json")?)?,
