@@ -425,8 +425,11 @@ fn collect_one(
                     continue;
                 }
                 let (w, h) = before[c].dimensions();
-                let mask =
-                    Mask::from_vec(w, h, e.mask.data).context("labeler mask has the image size")?;
+                let mask = e.mask;
+                anyhow::ensure!(
+                    (mask.width(), mask.height()) == (w, h),
+                    "labeler mask has the image size"
+                );
                 let (img, truth) = match e.kind {
                     ExampleKind::Pick => {
                         st.pick_positive += 1;

@@ -401,9 +401,9 @@ fn stored_label(
         .and_then(|v| v.as_str().map(str::to_string))
         .unwrap_or_default();
     let (bbox, rle, blob) = if ex.area > 0 {
-        let mask = Mask::from_vec(w, h, ex.mask.data.clone())
-            .expect("labeler mask has the image size; this is a bug");
-        let png = mask_png(&mask);
+        debug_assert_eq!((ex.mask.width(), ex.mask.height()), (w, h));
+        let mask = &ex.mask;
+        let png = mask_png(mask);
         let sha = sha256_hex(&png);
         (
             mask.bbox(),

@@ -30,12 +30,7 @@ fn name(o: &PickOutcome) -> &'static str {
 }
 
 fn to_mask(ex: &commonfate_server::label::Example) -> Mask {
-    Mask::from_vec(
-        ex.mask.width as u32,
-        ex.mask.height as u32,
-        ex.mask.data.clone(),
-    )
-    .unwrap()
+    ex.mask.clone()
 }
 
 #[test]

@@ -36,7 +36,7 @@ pub mod negatives;
 use image::RgbImage;
 use serde::{Deserialize, Serialize};
 
-use morph::Bitmap;
+use commonfate_proto::mask::Mask;
 
 /// Parameters of every labeling step; defaults follow the paper where it gives numbers.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -289,10 +289,10 @@ pub struct Example {
     pub outcome: Outcome,
     /// Why.
     pub reason: Reason,
-    /// The chosen component (after hole filling) as a full-image row-major 0/1 mask; empty
-    /// (all zero) when no component was chosen. Kept for negatives too: a small blob is
-    /// useful when auditing the labeler.
-    pub mask: Bitmap,
+    /// The chosen component (after hole filling) as a full-image mask; empty when no
+    /// component was chosen. Kept for negatives too: a small blob is useful when auditing
+    /// the labeler.
+    pub mask: Mask,
     /// Foreground pixels of `mask`.
     pub area: u64,
     /// The colour-difference threshold used (0..255 scale).
@@ -326,7 +326,7 @@ pub fn label_pair(
         kind,
         outcome: Outcome::Negative,
         reason,
-        mask: Bitmap::new(iw as usize, ih as usize),
+        mask: Mask::new(iw, ih),
         area: 0,
         threshold,
         noise_sigma,
@@ -378,7 +378,7 @@ pub fn label_pair(
         ExampleKind::Place => (-g1 / (1.0 + g1), -g0 / (1.0 + g0)),
     };
     let shadow_tol = (cfg.shadow_tolerance_k * noise_sigma).max(cfg.shadow_min_tolerance);
-    let mut changed = Bitmap::new(ww, wh);
+    let mut changed = vec![0u8; ww * wh];
     for y in 0..wh {
         let row = ((y0 as usize + y) * iw as usize + x0 as usize) * 3;
         for x in 0..ww {
@@ -405,24 +405,26 @@ pub fn label_pair(
                     }
                 }
             }
-            changed.data[p] = 1;
+            changed[p] = 1;
         }
     }
     // Everything after thresholding runs on the bounding box of the changed pixels plus a
     // margin that the morphology cannot cross (opening never grows the set), which gives the
     // same result as on the whole window at a fraction of the cost.
-    let Some([cx0, cy0, cx1, cy1]) = bounds(&changed) else {
+    let Some([cx0, cy0, cx1, cy1]) = bounds(&changed, ww) else {
         return empty(threshold, noise_sigma, Reason::NoChange);
     };
     let margin = (cfg.open_radius + cfg.close_radius + 2) as usize;
     let (bx0, by0) = (cx0.saturating_sub(margin), cy0.saturating_sub(margin));
     let (bx1, by1) = ((cx1 + margin + 1).min(ww), (cy1 + margin + 1).min(wh));
     let (bw, bh) = (bx1 - bx0, by1 - by0);
-    let mut crop = Bitmap::new(bw, bh);
+    let mut crop = Vec::with_capacity(bw * bh);
     for y in 0..bh {
         let src = (by0 + y) * ww + bx0;
-        crop.data[y * bw..(y + 1) * bw].copy_from_slice(&changed.data[src..src + bw]);
+        crop.extend_from_slice(&changed[src..src + bw]);
     }
+    let crop = Mask::from_vec(bw as u32, bh as u32, crop)
+        .expect("0/1 bytes of the crop's size: this is a bug");
     let cleaned = morph::close(
         &morph::open(&crop, cfg.open_radius as usize),
         cfg.close_radius as usize,
@@ -443,12 +445,12 @@ pub fn label_pair(
     let Some(chosen) = chosen else {
         return empty(threshold, noise_sigma, Reason::NoChange);
     };
-    let mut comp = Bitmap::new(bw, bh);
+    let mut comp = Mask::new(bw as u32, bh as u32);
     for &i in &chosen.pixels {
-        comp.data[i as usize] = 1;
+        comp.set(i % bw as u32, i / bw as u32, true);
     }
     if cfg.fill_holes {
-        comp = morph::fill_holes(&comp);
+        comp = comp.fill_holes();
     }
     let area = comp.area();
     let (outcome, reason) = if area as f64 > f64::from(cfg.max_area_fraction) * n as f64 {
@@ -458,11 +460,12 @@ pub fn label_pair(
     } else {
         (Outcome::Negative, Reason::TooSmall)
     };
-    let mut mask = Bitmap::new(iw as usize, ih as usize);
-    for y in 0..bh {
-        let dst = (y0 as usize + by0 + y) * iw as usize + x0 as usize + bx0;
-        mask.data[dst..dst + bw].copy_from_slice(&comp.data[y * bw..(y + 1) * bw]);
-    }
+    let mut mask = Mask::new(iw, ih);
+    mask.paste(
+        &comp,
+        i64::from(x0) + bx0 as i64,
+        i64::from(y0) + by0 as i64,
+    );
     Example {
         kind,
         outcome,
@@ -475,11 +478,11 @@ pub fn label_pair(
     }
 }
 
-/// Inclusive bounds [x0, y0, x1, y1] of the foreground, `None` if empty.
-fn bounds(b: &Bitmap) -> Option<[usize; 4]> {
+/// Inclusive bounds [x0, y0, x1, y1] of the set pixels of the row-major 0/1 bytes `b`
+/// (`width` per row), `None` if none is set.
+fn bounds(b: &[u8], width: usize) -> Option<[usize; 4]> {
     let mut out: Option<[usize; 4]> = None;
-    for y in 0..b.height {
-        let row = &b.data[y * b.width..(y + 1) * b.width];
+    for (y, row) in b.chunks_exact(width).enumerate() {
         let Some(first) = row.iter().position(|&v| v != 0) else {
             continue;
         };
@@ -800,7 +803,7 @@ mod tests {
             let cfg = LabelConfig { window, ..LabelConfig::default() };
             let point = [fx * f64::from(w), fy * f64::from(h)];
             let e = label_pair(&a, &b, point, ExampleKind::Pick, &cfg);
-            proptest::prop_assert_eq!((e.mask.width, e.mask.height), (w as usize, h as usize));
+            proptest::prop_assert_eq!((e.mask.width(), e.mask.height()), (w, h));
             proptest::prop_assert_eq!(e.area, e.mask.area());
             let [x, y, ww, wh] = e.window;
             proptest::prop_assert!(x + ww <= w && y + wh <= h, "{:?}", e.window);
