@@ -285,10 +285,10 @@ fn train_from(
         force: true,
     };
     let r = commonfate_model::train::train(net, &cfg, data, out, &opts, &mut |e| {
-        bar.set_message(format!(
-            "{what}: step {}/{steps} loss {:.3}",
-            e.step, e.loss
-        ))
+        crate::progress::say(
+            bar,
+            format!("{what}: step {}/{steps} loss {:.3}", e.step, e.loss),
+        )
     })?;
     Ok(r.seconds)
 }
@@ -369,12 +369,12 @@ pub fn run(args: CurveArgs) -> anyhow::Result<()> {
     bar.enable_steady_tick(Duration::from_millis(500));
 
     // 1. Evaluation sets and the bottom-up baseline.
-    bar.set_message("rendering the test and validation splits");
+    crate::progress::say(&bar, "rendering the test and validation splits");
     let ev = Evaluator::prepare(&sets, args.test_images, args.val_images, 1)?;
     bar.inc(1);
     let mut points = Vec::new();
     let mut stages = Vec::new();
-    bar.set_message("bottom-up proposals on both splits");
+    crate::progress::say(&bar, "bottom-up proposals on both splits");
     let bu_test = crate::experiments::evaluate_bottom_up(&ev.test_dir, &ev.test)?;
     let bu_val = crate::experiments::evaluate_bottom_up(&ev.val_dir, &ev.val)?;
     points.push(Point {
@@ -398,12 +398,15 @@ pub fn run(args: CurveArgs) -> anyhow::Result<()> {
         (args.passive, args.passive_steps),
         MaskLoss::Ce,
         args.seed,
-        &|n| bar.set_message(format!("recording passive pair {n}")),
+        &|n| crate::progress::say(&bar, format!("recording passive pair {n}")),
         &mut |step, loss| {
-            bar.set_message(format!(
-                "passive pretraining step {step}/{} loss {loss:.3}",
-                args.passive_steps
-            ))
+            crate::progress::say(
+                &bar,
+                format!(
+                    "passive pretraining step {step}/{} loss {loss:.3}",
+                    args.passive_steps
+                ),
+            )
         },
     )?;
     let (test, val) = scores(&ev, &v0)?;
@@ -450,11 +453,10 @@ pub fn run(args: CurveArgs) -> anyhow::Result<()> {
             .map_or(String::new(), |f| f.to_string_lossy().into_owned());
         let c = collect(Some(&prev), new, args.seed * 100 + k as u64, &opts, &|n| {
             if n % 50 == 0 {
-                bar.set_message(format!(
-                    "stage {}: interaction {}/{budget}",
-                    k + 1,
-                    prev_budget + n
-                ))
+                crate::progress::say(
+                    &bar,
+                    format!("stage {}: interaction {}/{budget}", k + 1, prev_budget + n),
+                )
             }
         })?;
         for p in c.positives {
@@ -468,10 +470,13 @@ pub fn run(args: CurveArgs) -> anyhow::Result<()> {
         let dir = models.join(format!("v{}-{budget}", k + 1));
         let (steps, secs) = if positives.items.is_empty() {
             // Nothing to train on yet: the version carries over unchanged.
-            bar.println(format!(
-                "stage {}: no positive label in {budget} interactions; the model stays",
-                k + 1
-            ));
+            crate::progress::println(
+                &bar,
+                format!(
+                    "stage {}: no positive label in {budget} interactions; the model stays",
+                    k + 1
+                ),
+            );
             copy_dir(&prev, &dir)?;
             (0, 0.0)
         } else {
@@ -491,7 +496,7 @@ pub fn run(args: CurveArgs) -> anyhow::Result<()> {
             (steps, secs)
         };
         steps_so_far += steps;
-        bar.set_message(format!("stage {}: evaluating", k + 1));
+        crate::progress::say(&bar, format!("stage {}: evaluating", k + 1));
         let (test, val) = scores(&ev, &dir)?;
         points.push(Point {
             chain: "active".into(),
@@ -515,7 +520,10 @@ pub fn run(args: CurveArgs) -> anyhow::Result<()> {
         bar.inc(1);
         if !args.no_strong {
             let n = (budget as usize).min(args.max_images);
-            bar.set_message(format!("stage {}: rendering {n} labelled scenes", k + 1));
+            crate::progress::say(
+                &bar,
+                format!("stage {}: rendering {n} labelled scenes", k + 1),
+            );
             let dir_s = sets.join("strong");
             write_dataset(
                 &DatasetSpec::new(Split::Train, Split::Train, n, args.seed * 100 + k as u64),
@@ -617,7 +625,7 @@ pub fn run(args: CurveArgs) -> anyhow::Result<()> {
             .sum();
         let pairs = (b as usize).min(args.max_images);
         let dir = sets.join("passive-compare");
-        bar.set_message(format!("recording {pairs} passive pairs"));
+        crate::progress::say(&bar, format!("recording {pairs} passive pairs"));
         commonfate_sim::passive::record_passive(
             &commonfate_sim::passive::PassiveSpec {
                 count: pairs,

@@ -352,23 +352,71 @@ pub fn prepare_out(out: &Path, force: bool) -> anyhow::Result<()> {
 /// Runs the demo.
 pub fn run(args: DemoArgs) -> anyhow::Result<()> {
     let started = Instant::now();
+    check_args(&args)?;
+    prepare_out(&args.out, args.force)?;
+    let ui = Ui::new()?;
+    let (evaluator, bottom_up) = render_sets(&args, &ui)?;
+    let model0 = pretrain(&args, &ui)?;
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .context("starting the async runtime")?;
+    let server = serve(&rt, &args, &model0)?;
+    let robots = Robots::start(&args, &server.url)?;
+    let (versions, evaluated) = rounds(&rt, &args, &ui, &server, &robots, &evaluator, started)?;
+    let report = finish(&rt, &args, server, robots, versions, bottom_up, started)?;
+    crate::progress::say(&ui.status, "writing the report");
+    report::write(
+        &args.out,
+        &report,
+        &evaluated,
+        &evaluator.test_dir,
+        &evaluator.test,
+    )?;
+    ui.status.finish_and_clear();
+    print_summary(&args, &report);
+    Ok(())
+}
+
+/// Refuses settings the run cannot start with, before anything is written.
+fn check_args(args: &DemoArgs) -> anyhow::Result<()> {
     if args.workers == 0 || args.interactions == 0 {
         anyhow::bail!("--workers and --interactions must be positive");
     }
     commonfate_model::loss::MaskLoss::from_name(&args.loss).context("--loss")?;
     commonfate_model::loss::MaskLoss::from_name(&args.passive_loss).context("--passive-loss")?;
-    prepare_out(&args.out, args.force)?;
+    policy_query(args)?;
+    Ok(())
+}
+
+/// The progress display: a status line above the stage bars.
+struct Ui {
+    multi: MultiProgress,
+    status: ProgressBar,
+}
+
+impl Ui {
+    fn new() -> anyhow::Result<Ui> {
+        let multi = MultiProgress::new();
+        let status = multi.add(ProgressBar::new_spinner());
+        status.set_style(style("{spinner} [{elapsed_precise}] {msg}")?);
+        status.enable_steady_tick(Duration::from_millis(200));
+        Ok(Ui { multi, status })
+    }
+}
+
+/// Stage 1: the evaluation sets (objects and backgrounds never seen in training) and the
+/// bottom-up baseline on them.
+fn render_sets(args: &DemoArgs, ui: &Ui) -> anyhow::Result<(Evaluator, BottomUpScore)> {
     let sets = args.out.join("sets");
     std::fs::create_dir_all(&sets).with_context(|| format!("creating {}", sets.display()))?;
-    let multi = MultiProgress::new();
-    let status = multi.add(ProgressBar::new_spinner());
-    status.set_style(style("{spinner} [{elapsed_precise}] {msg}")?);
-    status.enable_steady_tick(Duration::from_millis(200));
-
-    // 1. Evaluation sets: never-seen objects and backgrounds.
-    status.set_message("rendering the sim validation and test splits");
+    crate::progress::say(&ui.status, "rendering the sim validation and test splits");
     let evaluator = Evaluator::prepare(&sets, args.test_images, args.val_images, args.seed)?;
-    status.set_message("bottom-up proposals on the test and validation images");
+    crate::progress::say(
+        &ui.status,
+        "bottom-up proposals on the test and validation images",
+    );
     let bottom_up = BottomUpScore {
         test: score(&crate::experiments::evaluate_bottom_up(
             &evaluator.test_dir,
@@ -379,61 +427,64 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
             &evaluator.val,
         )?),
     };
+    Ok((evaluator, bottom_up))
+}
 
-    // 2. Passive pretraining (or an untrained start).
+/// Stage 2: passive pretraining (or an untrained start); the first model's directory.
+fn pretrain(args: &DemoArgs, ui: &Ui) -> anyhow::Result<PathBuf> {
     let model0 = args.out.join("models").join("pretrained");
     std::fs::create_dir_all(args.out.join("models"))?;
     let net_cfg = commonfate_model::config::NetConfig::preset(&args.preset)?;
-    if args.passive > 0 {
-        let bar = multi.add(ProgressBar::new(args.passive_steps as u64));
-        bar.set_style(style(
-            "passive pretraining {bar:30} {pos}/{len} [{elapsed_precise} ETA {eta}] {msg}",
-        )?);
-        let loss = commonfate_model::loss::MaskLoss::from_name(&args.passive_loss)?;
-        pretrain_passive(
-            &sets.join("passive"),
-            &model0,
-            &net_cfg,
-            (args.passive, args.passive_steps),
-            loss,
-            args.seed,
-            &|n| status.set_message(format!("recording passive pairs {n}/{}", args.passive)),
-            &mut |step, loss| {
-                bar.set_position(step as u64);
-                bar.set_message(format!("loss {loss:.3}"));
-            },
-        )?;
-        bar.finish_and_clear();
-    } else {
+    if args.passive == 0 {
         commonfate_model::train::write_untrained(&model0, &net_cfg, args.seed)?;
+        return Ok(model0);
     }
+    let bar = ui.multi.add(ProgressBar::new(args.passive_steps as u64));
+    bar.set_style(style(
+        "passive pretraining {bar:30} {pos}/{len} [{elapsed_precise} ETA {eta}] {msg}",
+    )?);
+    let loss = commonfate_model::loss::MaskLoss::from_name(&args.passive_loss)?;
+    pretrain_passive(
+        &args.out.join("sets").join("passive"),
+        &model0,
+        &net_cfg,
+        (args.passive, args.passive_steps),
+        loss,
+        args.seed,
+        &|n| {
+            crate::progress::say(
+                &ui.status,
+                format!("recording passive pairs {n}/{}", args.passive),
+            )
+        },
+        &mut |step, loss| {
+            bar.set_position(step as u64);
+            bar.set_message(format!("loss {loss:.3}"));
+        },
+    )?;
+    bar.finish_and_clear();
+    Ok(model0)
+}
 
-    // 3. The server with the scheduler, serving the pretrained model.
-    let rt = tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(2)
-        .enable_all()
-        .build()
-        .context("starting the async runtime")?;
-    let data = args.out.join("data");
-    let mut cfg = ServerConfig::defaults(&data);
-    cfg.model = Some(model0.clone());
+/// Stage 3: the server with the training scheduler, serving the first model.
+fn serve(
+    rt: &tokio::runtime::Runtime,
+    args: &DemoArgs,
+    model0: &Path,
+) -> anyhow::Result<InProcessServer> {
+    let mut cfg = ServerConfig::defaults(args.out.join("data"));
+    cfg.model = Some(model0.to_path_buf());
     cfg.update_interval = args.update_interval;
     cfg.train_steps = args.train_steps;
     cfg.train_loss = args.loss.clone();
     cfg.train_preset = args.preset.clone();
     cfg.request_timeout_secs = 600;
-    let server = rt.block_on(InProcessServer::start(cfg))?;
-    let (url, state) = (server.url.clone(), server.state.clone());
+    rt.block_on(InProcessServer::start(cfg))
+}
 
-    // 4. The robots, in rounds: each round is `--update-interval` interactions; then the
-    // robots wait while the server retrains on them and the new version is evaluated
-    // (the paper's Algorithm 1) when --pause is given; by default they never wait.
-    let round = if !args.pause || args.update_interval == 0 {
-        args.interactions
-    } else {
-        args.update_interval
-    };
-    let segment_query = SegmentQuery {
+/// What the robots ask `POST /segment` for (`--policy-scales`, `--policy-windows`).
+fn policy_query(args: &DemoArgs) -> anyhow::Result<SegmentQuery> {
+    let query = SegmentQuery {
         windows: Some(args.policy_windows),
         scales: (!args.policy_scales.is_empty()).then(|| {
             args.policy_scales
@@ -444,53 +495,129 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
         }),
         ..SegmentQuery::default()
     };
-    segment_query
+    query
         .validate()
         .map_err(|e| anyhow::anyhow!("--policy-scales/--policy-windows: {e}"))?;
-    let world = WorldConfig {
-        background_interval: args.background_interval,
-        ..WorldConfig::default()
-    };
-    let (done_tx, done_rx) = std::sync::mpsc::channel::<anyhow::Result<()>>();
-    let mut quotas = Vec::new();
-    let mut workers = Vec::new();
-    for k in 0..args.workers {
-        let (quota_tx, quota_rx) = std::sync::mpsc::channel::<u64>();
-        quotas.push(quota_tx);
-        let robot = SimWorker {
-            world: world.clone(),
-            segment: segment_query.clone(),
-            interactions: Some(0),
-            ..SimWorker::numbered(k, args.seed, args.out.join(format!("spool-{k}")))
+    Ok(query)
+}
+
+/// Stage 4: the sim robots, one thread each. Each waits for a quota (its running total of
+/// interactions), works until it is reached and uploaded, reports, and waits for the next.
+struct Robots {
+    quotas: Vec<std::sync::mpsc::Sender<u64>>,
+    done: std::sync::mpsc::Receiver<anyhow::Result<()>>,
+    threads: Vec<std::thread::JoinHandle<anyhow::Result<()>>>,
+}
+
+impl Robots {
+    fn start(args: &DemoArgs, url: &str) -> anyhow::Result<Robots> {
+        let segment = policy_query(args)?;
+        let world = WorldConfig {
+            background_interval: args.background_interval,
+            ..WorldConfig::default()
         };
-        let (url, done) = (url.clone(), done_tx.clone());
-        workers.push(std::thread::spawn(move || -> anyhow::Result<()> {
-            let mut d = robot.daemon(&url)?;
-            // Each message raises this robot's total; the round ends when it is reached
-            // and uploaded.
-            for total in quota_rx {
-                d.set_quota(Some(total));
-                let r = harness::run_to_quota(&mut d);
-                let failed = r.is_err();
-                let _ = done.send(r);
-                if failed {
-                    break;
+        let (done_tx, done) = std::sync::mpsc::channel::<anyhow::Result<()>>();
+        let mut quotas = Vec::new();
+        let mut threads = Vec::new();
+        for k in 0..args.workers {
+            let (quota_tx, quota_rx) = std::sync::mpsc::channel::<u64>();
+            quotas.push(quota_tx);
+            let robot = SimWorker {
+                world: world.clone(),
+                segment: segment.clone(),
+                interactions: Some(0),
+                ..SimWorker::numbered(k, args.seed, args.out.join(format!("spool-{k}")))
+            };
+            let (url, done) = (url.to_string(), done_tx.clone());
+            threads.push(std::thread::spawn(move || -> anyhow::Result<()> {
+                let mut d = robot.daemon(&url)?;
+                for total in quota_rx {
+                    d.set_quota(Some(total));
+                    let r = harness::run_to_quota(&mut d);
+                    let failed = r.is_err();
+                    let _ = done.send(r);
+                    if failed {
+                        break;
+                    }
+                }
+                Ok(())
+            }));
+        }
+        Ok(Robots {
+            quotas,
+            done,
+            threads,
+        })
+    }
+
+    /// Raises the robots' totals to `target` interactions in all and returns when each has
+    /// reached and uploaded its share; `tick` runs about twice a second meanwhile.
+    fn work_until(
+        &self,
+        target: u64,
+        mut tick: impl FnMut() -> anyhow::Result<()>,
+    ) -> anyhow::Result<()> {
+        let n = self.quotas.len();
+        for (k, q) in self.quotas.iter().enumerate() {
+            q.send(harness::share(target, k, n))
+                .map_err(|_| anyhow::anyhow!("robot {k} stopped"))?;
+        }
+        let mut finished = 0;
+        while finished < n {
+            match self.done.recv_timeout(Duration::from_millis(500)) {
+                Ok(r) => {
+                    r.context("a simulated robot failed")?;
+                    finished += 1;
+                }
+                Err(std::sync::mpsc::RecvTimeoutError::Timeout) => {}
+                Err(std::sync::mpsc::RecvTimeoutError::Disconnected) => {
+                    anyhow::bail!("the simulated robots stopped")
                 }
             }
-            Ok(())
-        }));
+            tick()?;
+        }
+        Ok(())
     }
-    drop(done_tx);
 
-    // 5. Rounds; every new version is evaluated as it appears.
-    let bar = multi.add(ProgressBar::new(args.interactions));
+    /// Ends every robot thread (their spools are drained: each quota was uploaded).
+    fn stop(self) -> anyhow::Result<()> {
+        drop(self.quotas);
+        for t in self.threads {
+            t.join()
+                .map_err(|_| anyhow::anyhow!("a robot thread panicked"))??;
+        }
+        Ok(())
+    }
+}
+
+/// Every evaluated version's name and its evaluation, in order.
+type EvaluatedVersions = Vec<(String, Evaluated)>;
+
+/// Stage 5: the rounds. Each round is `--update-interval` interactions when `--pause` is
+/// given (the robots wait while the server retrains on them: the paper's Algorithm 1), else
+/// one round of all of them while the server retrains beside the robots. Every new model
+/// version is evaluated on the test and validation sets as it appears.
+fn rounds(
+    rt: &tokio::runtime::Runtime,
+    args: &DemoArgs,
+    ui: &Ui,
+    server: &InProcessServer,
+    robots: &Robots,
+    evaluator: &Evaluator,
+    started: Instant,
+) -> anyhow::Result<(Vec<VersionPoint>, EvaluatedVersions)> {
+    let round = if !args.pause || args.update_interval == 0 {
+        args.interactions
+    } else {
+        args.update_interval
+    };
+    let bar = ui.multi.add(ProgressBar::new(args.interactions));
     bar.set_style(style(
         "interactions {bar:30} {pos}/{len} [{elapsed_precise}] {msg}",
     )?);
     let mut points: Vec<VersionPoint> = Vec::new();
-    let mut evaluated: Vec<(String, Evaluated)> = Vec::new();
-    let registry = state.registry.clone();
-    let store = state.store.clone();
+    let mut evaluated: EvaluatedVersions = Vec::new();
+    let (registry, store) = (&server.state.registry, &server.state.store);
     let mut target = 0u64;
     loop {
         // Evaluate what is new first (the pretrained model before the first round).
@@ -502,10 +629,10 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
             .collect();
         fresh.sort_by_key(|v| v.id);
         for v in fresh {
-            status.set_message(format!(
-                "evaluating {} on the val and test splits",
-                v.version
-            ));
+            crate::progress::say(
+                &ui.status,
+                format!("evaluating {} on the val and test splits", v.version),
+            );
             let ev = evaluator.evaluate(&registry.version_dir(&v))?;
             let seen = match v.source {
                 commonfate_server::store::ModelSource::Cli => 0,
@@ -538,51 +665,51 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
         if target >= args.interactions {
             break;
         }
-        // The next round.
         target = (target + round).min(args.interactions);
-        status.set_message(format!("robots working; latest {latest}"));
-        for (k, q) in quotas.iter().enumerate() {
-            q.send(harness::share(target, k, args.workers))
-                .map_err(|_| anyhow::anyhow!("worker {k} stopped"))?;
-        }
-        let mut finished = 0;
-        while finished < args.workers {
-            match done_rx.recv_timeout(Duration::from_millis(500)) {
-                Ok(r) => {
-                    r.context("a simulated robot failed")?;
-                    finished += 1;
-                }
-                Err(std::sync::mpsc::RecvTimeoutError::Timeout) => {}
-                Err(std::sync::mpsc::RecvTimeoutError::Disconnected) => {
-                    anyhow::bail!("the simulated robots stopped")
-                }
-            }
+        crate::progress::say(&ui.status, format!("robots working; latest {latest}"));
+        robots.work_until(target, || {
             let n = rt.block_on(store.count_interactions())?;
             let (pos, neg) = rt.block_on(store.label_outcomes(Some(0)))?;
             bar.set_position(n);
             bar.set_message(format!(
                 "serving {} · positive labels (camera 0) {:.0}%",
-                state.engine.active_version().unwrap_or_else(|| "-".into()),
+                server
+                    .state
+                    .engine
+                    .active_version()
+                    .unwrap_or_else(|| "-".into()),
                 100.0 * pos as f64 / (pos + neg).max(1) as f64,
             ));
-        }
+            Ok(())
+        })?;
         // Let the scheduler train on the round (it is woken by every upload).
-        status.set_message(format!(
-            "retraining on {target} interactions; latest {latest}"
-        ));
+        crate::progress::say(
+            &ui.status,
+            format!("retraining on {target} interactions; latest {latest}"),
+        );
         let t = Instant::now();
         while !(t.elapsed() > Duration::from_secs(1)
-            && training_settled(&rt, &store, args.update_interval)?)
+            && training_settled(rt, store, args.update_interval)?)
         {
             std::thread::sleep(Duration::from_millis(300));
         }
     }
     bar.finish();
-    drop(quotas);
-    for w in workers {
-        w.join()
-            .map_err(|_| anyhow::anyhow!("a worker thread panicked"))??;
-    }
+    Ok((points, evaluated))
+}
+
+/// Stage 6: stops the robots and the server and gathers the report's numbers.
+fn finish(
+    rt: &tokio::runtime::Runtime,
+    args: &DemoArgs,
+    server: InProcessServer,
+    robots: Robots,
+    versions: Vec<VersionPoint>,
+    bottom_up: BottomUpScore,
+    started: Instant,
+) -> anyhow::Result<DemoReport> {
+    robots.stop()?;
+    let store = server.state.store.clone();
     let n = rt.block_on(store.count_interactions())?;
     let (pos, neg) = rt.block_on(store.label_outcomes(None))?;
     let pick_rates = rt
@@ -596,8 +723,7 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
         .collect();
     let training = serde_json::to_value(rt.block_on(store.list_training_runs(1000))?)?;
     rt.block_on(server.stop())?;
-
-    let report = DemoReport {
+    Ok(DemoReport {
         args: serde_json::json!({
             "interactions": args.interactions, "workers": args.workers,
             "passive": args.passive, "passive_steps": args.passive_steps,
@@ -611,30 +737,23 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
         interactions: n,
         positive_labels: pos,
         negative_labels: neg,
-        versions: points,
+        versions,
         bottom_up,
         pick_rates,
         training,
         machine: machine(),
-    };
-    status.set_message("writing the report");
-    report::write(
-        &args.out,
-        &report,
-        &evaluated,
-        &evaluator.test_dir,
-        &evaluator.test,
-    )?;
-    status.finish_and_clear();
-    let first = report.versions.first();
-    let last = report.versions.last();
+    })
+}
+
+/// The run's outcome on stderr: time, versions, first and last test AP beside bottom-up.
+fn print_summary(args: &DemoArgs, report: &DemoReport) {
     eprintln!(
         "demo finished in {:.0} s: {} interactions, {} model versions",
         report.seconds,
         report.interactions,
         report.versions.len()
     );
-    if let (Some(a), Some(b)) = (first, last) {
+    if let (Some(a), Some(b)) = (report.versions.first(), report.versions.last()) {
         eprintln!(
             "test split (unseen objects and backgrounds): AP@0.5 {:.3} ({}) -> {:.3} ({}), AP@0.3 {:.3} -> {:.3}; bottom-up {:.3} / {:.3}",
             a.test.ap50,
@@ -648,7 +767,6 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
         );
     }
     eprintln!("report: {}", args.out.join("report.html").display());
-    Ok(())
 }
 
 /// No training run in progress, and either fewer than `interval` labelled interactions

@@ -9,6 +9,7 @@ mod curve;
 mod demo;
 mod experiments;
 mod harness;
+mod progress;
 mod rearrange;
 mod report;
 
