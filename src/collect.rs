@@ -31,7 +31,7 @@ use commonfate_sim::WorldConfig;
 use commonfate_worker::daemon::clamp_px;
 use commonfate_worker::policy::{self, PickSource, PolicyConfig};
 use commonfate_worker::robot::{Robot, SimRobot};
-use rand::SeedableRng;
+use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 
@@ -54,6 +54,12 @@ pub struct CollectOptions {
     pub label: LabelConfig,
     /// The simulated world.
     pub world: WorldConfig,
+    /// Positives kept: each collector thread keeps a uniform reservoir of its share
+    /// (`usize::MAX`: all). At ≈ 0.45 MB per positive a 12,000-interaction stage would
+    /// otherwise hold ~40,000 of them (18 GB).
+    pub keep_positives: usize,
+    /// Background windows kept, the same way.
+    pub keep_backgrounds: usize,
 }
 
 impl Default for CollectOptions {
@@ -67,8 +73,82 @@ impl Default for CollectOptions {
             windows: 150,
             label: LabelConfig::default(),
             world: WorldConfig::default(),
+            keep_positives: usize::MAX,
+            keep_backgrounds: usize::MAX,
         }
     }
+}
+
+/// A uniform sample of at most `cap` of the items pushed into it (reservoir sampling).
+#[derive(Debug)]
+pub struct Reservoir<T> {
+    /// The sample.
+    pub items: Vec<T>,
+    seen: u64,
+    cap: usize,
+}
+
+impl<T> Reservoir<T> {
+    /// An empty reservoir of capacity `cap`.
+    pub fn new(cap: usize) -> Self {
+        Reservoir {
+            items: Vec::new(),
+            seen: 0,
+            cap,
+        }
+    }
+
+    /// Items offered so far.
+    pub fn seen(&self) -> u64 {
+        self.seen
+    }
+
+    /// Offers one item.
+    pub fn push(&mut self, x: T, rng: &mut impl Rng) {
+        self.seen += 1;
+        if self.items.len() < self.cap {
+            self.items.push(x);
+        } else {
+            let j = rng.random_range(0..self.seen);
+            if (j as usize) < self.cap {
+                self.items[j as usize] = x;
+            }
+        }
+    }
+
+    /// Merges `sample`, a uniform sample (at least `min(seen, cap)` items) of `seen` new
+    /// items, so that the reservoir is again a uniform sample of everything offered: how many
+    /// of the kept items are new follows the hypergeometric law of drawing `cap` from old and
+    /// new together, then that many are taken at random from each side.
+    pub fn merge(&mut self, mut sample: Vec<T>, seen: u64, rng: &mut impl Rng) {
+        let total = self.seen + seen;
+        let keep = (self.cap as u64).min(total) as usize;
+        let (mut new_left, mut old_left, mut from_new) = (seen, self.seen, 0usize);
+        for _ in 0..keep {
+            if rng.random_range(0..new_left + old_left) < new_left {
+                from_new += 1;
+                new_left -= 1;
+            } else {
+                old_left -= 1;
+            }
+        }
+        let from_new = from_new.min(sample.len());
+        let from_old = (keep - from_new).min(self.items.len());
+        choose_in_place(&mut self.items, from_old, rng);
+        choose_in_place(&mut sample, from_new, rng);
+        self.items.extend(sample);
+        self.seen = total;
+    }
+}
+
+/// Keeps `k` of `v`'s items, chosen uniformly at random (partial Fisher–Yates).
+fn choose_in_place<T>(v: &mut Vec<T>, k: usize, rng: &mut impl Rng) {
+    let n = v.len();
+    for i in 0..k.min(n) {
+        let j = rng.random_range(i..n);
+        v.swap(i, j);
+    }
+    v.truncate(k);
 }
 
 /// One camera's tally against the sim's truth.
@@ -183,10 +263,15 @@ pub struct Positive {
 /// What one collection produced.
 #[derive(Debug, Default)]
 pub struct Collected {
-    /// Positive examples, in collection order per thread.
+    /// Positive examples: all of them, or a uniform sample of each thread's when
+    /// [`CollectOptions::keep_positives`] is smaller.
     pub positives: Vec<Positive>,
-    /// Failed picks: one background crop per camera.
+    /// How many positives the collection produced.
+    pub positives_seen: u64,
+    /// Failed picks: one background crop per camera (sampled the same way).
     pub backgrounds: Vec<TrainImage>,
+    /// How many background windows the collection produced.
+    pub backgrounds_seen: u64,
     /// Statistics.
     pub stats: CollectStats,
 }
@@ -236,7 +321,9 @@ pub fn collect(
     for r in results {
         let r = r?;
         out.positives.extend(r.positives);
+        out.positives_seen += r.positives_seen;
         out.backgrounds.extend(r.backgrounds);
+        out.backgrounds_seen += r.backgrounds_seen;
         out.stats.add(&r.stats);
     }
     out.stats.seconds = started.elapsed().as_secs_f64();
@@ -281,6 +368,11 @@ fn collect_one(
         },
         ..Collected::default()
     };
+    // This thread's share of what the collection keeps, sampled uniformly from its stream.
+    let share = |cap: usize| cap.div_ceil(opts.workers.max(1));
+    let mut positives = Reservoir::new(share(opts.keep_positives));
+    let mut backgrounds = Reservoir::new(share(opts.keep_backgrounds));
+    let mut keep_rng = ChaCha8Rng::seed_from_u64(seed ^ 0x0005_a4b1_e000);
     let mut since_reset = 0u32;
     for i in 0..n {
         let t = Instant::now();
@@ -461,14 +553,17 @@ fn collect_one(
                     .filter(|(id, _)| Some(*id) != named)
                     .filter_map(|(_, m)| Instance::from_mask(m))
                     .collect();
-                out.positives.push(Positive {
-                    image: TrainImage::new(
-                        format!("fast-{k}-{i:07}-c{c}-{}", e.kind.as_str()),
-                        img.clone(),
-                        std::slice::from_ref(&mask),
-                    ),
-                    unlabelled,
-                });
+                positives.push(
+                    Positive {
+                        image: TrainImage::new(
+                            format!("fast-{k}-{i:07}-c{c}-{}", e.kind.as_str()),
+                            img.clone(),
+                            std::slice::from_ref(&mask),
+                        ),
+                        unlabelled,
+                    },
+                    &mut keep_rng,
+                );
             }
             let on_object = |w: &BackgroundWindow| {
                 let (x, y) = (w.center[0].floor() as i64, w.center[1].floor() as i64);
@@ -487,15 +582,85 @@ fn collect_one(
             if let Some(w) = windows.get(&(c as u32)) {
                 st.backgrounds += 1;
                 st.backgrounds_on_object += u64::from(on_object(w));
-                out.backgrounds.push(TrainImage::background(
-                    format!("fast-{k}-{i:07}-c{c}-background"),
-                    &before[c],
-                    *w,
-                    64.0,
-                ));
+                backgrounds.push(
+                    TrainImage::background(
+                        format!("fast-{k}-{i:07}-c{c}-background"),
+                        &before[c],
+                        *w,
+                        64.0,
+                    ),
+                    &mut keep_rng,
+                );
             }
         }
         tick();
     }
+    out.positives_seen = positives.seen();
+    out.positives = positives.items;
+    out.backgrounds_seen = backgrounds.seen();
+    out.backgrounds = backgrounds.items;
     Ok(out)
+}
+
+#[cfg(test)]
+mod reservoir_tests {
+    use super::Reservoir;
+    use rand::SeedableRng;
+    use rand_chacha::ChaCha8Rng;
+
+    /// Stages of 3000, 1000 and 12,000 items, each sampled to at most the pool's size before
+    /// merging, leave a uniform sample of all 16,000: each stage's share of the pool is its
+    /// share of the items.
+    #[test]
+    fn merged_stages_are_a_uniform_sample_of_everything() {
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let mut pool: Reservoir<u32> = Reservoir::new(2000);
+        let mut next = 0u32;
+        for n in [3000u32, 1000, 12_000] {
+            let mut stage = Reservoir::new(2000);
+            for _ in 0..n {
+                stage.push(next, &mut rng);
+                next += 1;
+            }
+            assert!(stage.items.len() <= 2000);
+            let seen = stage.seen();
+            pool.merge(stage.items, seen, &mut rng);
+            assert_eq!(pool.items.len(), 2000);
+        }
+        assert_eq!(pool.seen(), 16_000);
+        let mut sorted = pool.items.clone();
+        sorted.sort_unstable();
+        sorted.dedup();
+        assert_eq!(sorted.len(), 2000, "no item twice");
+        let share = |lo: u32, hi: u32| {
+            pool.items
+                .iter()
+                .filter(|&&x| (lo..hi).contains(&x))
+                .count() as f64
+                / 2000.0
+        };
+        // Expected 0.1875, 0.0625, 0.75 (binomial sd ≤ 0.01).
+        assert!((share(0, 3000) - 0.1875).abs() < 0.04, "{}", share(0, 3000));
+        assert!(
+            (share(3000, 4000) - 0.0625).abs() < 0.03,
+            "{}",
+            share(3000, 4000)
+        );
+        assert!(
+            (share(4000, 16_000) - 0.75).abs() < 0.04,
+            "{}",
+            share(4000, 16_000)
+        );
+    }
+
+    #[test]
+    fn a_pool_under_its_capacity_keeps_everything() {
+        let mut rng = ChaCha8Rng::seed_from_u64(1);
+        let mut pool: Reservoir<u32> = Reservoir::new(100);
+        pool.merge((0..30).collect(), 30, &mut rng);
+        pool.merge((30..70).collect(), 40, &mut rng);
+        let mut v = pool.items.clone();
+        v.sort_unstable();
+        assert_eq!(v, (0..70).collect::<Vec<_>>());
+    }
 }

@@ -36,7 +36,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 
-use crate::collect::{CollectOptions, CollectStats, Positive, collect};
+use crate::collect::{CollectOptions, CollectStats, Positive, Reservoir, collect};
 use crate::demo::{Evaluator, SplitScore, score};
 use crate::experiments::mean_std;
 
@@ -176,35 +176,6 @@ pub struct CurveReport {
     pub stages: Vec<Stage>,
     /// Every scored model.
     pub points: Vec<Point>,
-}
-
-/// A uniform reservoir of at most `cap` items.
-struct Reservoir<T> {
-    items: Vec<T>,
-    seen: u64,
-    cap: usize,
-}
-
-impl<T> Reservoir<T> {
-    fn new(cap: usize) -> Self {
-        Reservoir {
-            items: Vec::new(),
-            seen: 0,
-            cap,
-        }
-    }
-
-    fn push(&mut self, x: T, rng: &mut impl Rng) {
-        self.seen += 1;
-        if self.items.len() < self.cap {
-            self.items.push(x);
-        } else {
-            let j = rng.random_range(0..self.seen);
-            if (j as usize) < self.cap {
-                self.items[j as usize] = x;
-            }
-        }
-    }
 }
 
 fn style(t: &str) -> anyhow::Result<ProgressStyle> {
@@ -438,6 +409,10 @@ pub fn run(args: CurveArgs) -> anyhow::Result<()> {
             background_interval: args.background_interval,
             ..WorldConfig::default()
         },
+        // Each collection keeps no more than the pool can hold (memory stays bounded
+        // whatever the stage's size); the sample merges into the pool uniformly.
+        keep_positives: args.max_images,
+        keep_backgrounds: args.max_backgrounds,
         ..CollectOptions::default()
     };
     let mut rng = ChaCha8Rng::seed_from_u64(args.seed ^ 0xc0ffee);
@@ -459,12 +434,8 @@ pub fn run(args: CurveArgs) -> anyhow::Result<()> {
                 )
             }
         })?;
-        for p in c.positives {
-            positives.push(p, &mut rng);
-        }
-        for b in c.backgrounds {
-            backgrounds.push(b, &mut rng);
-        }
+        positives.merge(c.positives, c.positives_seen, &mut rng);
+        backgrounds.merge(c.backgrounds, c.backgrounds_seen, &mut rng);
         bar.inc(1);
         let (rate, draws) = unlabelled_rate(&positives.items, &net, 2000, args.seed)?;
         let dir = models.join(format!("v{}-{budget}", k + 1));
