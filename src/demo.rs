@@ -671,15 +671,19 @@ fn rounds(
             let n = rt.block_on(store.count_interactions())?;
             let (pos, neg) = rt.block_on(store.label_outcomes(Some(0)))?;
             bar.set_position(n);
-            bar.set_message(format!(
-                "serving {} · positive labels (camera 0) {:.0}%",
-                server
-                    .state
-                    .engine
-                    .active_version()
-                    .unwrap_or_else(|| "-".into()),
-                100.0 * pos as f64 / (pos + neg).max(1) as f64,
-            ));
+            let serving = server
+                .state
+                .engine
+                .active_version()
+                .unwrap_or_else(|| "-".into());
+            let share = 100.0 * pos as f64 / (pos + neg).max(1) as f64;
+            let msg = format!("serving {serving} · positive labels (camera 0) {share:.0}%");
+            if bar.is_hidden() {
+                // No terminal: the interaction count goes into the log line.
+                crate::progress::say(&bar, format!("robots: {n} interactions, {msg}"));
+            } else {
+                bar.set_message(msg);
+            }
             Ok(())
         })?;
         // Let the scheduler train on the round (it is woken by every upload).
