@@ -7,7 +7,7 @@
 //!    first version.
 //! 3. Stages at growing budgets (cumulative interactions, default 250, 1000, 4000, 16000):
 //!    the sim robots collect the new interactions on the previous version's hypotheses
-//!    through the fast in-process path ([`crate::collect`]), the examples join a pool
+//!    through the fast in-process path ([`crate::harness::collect`]), the examples join a pool
 //!    (every positive and every failed pick's background window; past `--max-images` a
 //!    uniform reservoir), and the next version trains *from the previous one* for steps in
 //!    proportion to the new interactions. Every version is scored on both splits, with the
@@ -36,9 +36,9 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 
-use crate::collect::{CollectOptions, CollectStats, Positive, Reservoir, collect};
 use crate::demo::{Evaluator, SplitScore, score};
 use crate::experiments::mean_std;
+use crate::harness::collect::{CollectOptions, CollectStats, Positive, Reservoir, collect};
 
 /// The learning curve and its comparisons (see the module documentation).
 #[derive(Debug, Clone, Args)]
@@ -707,7 +707,7 @@ pub fn markdown(r: &CurveReport) -> String {
         s,
         "\n## Labels per camera (all stages)\n\n| camera | pick positives | recall of carried objects | mean pick-mask IoU with the truth | place positives |\n|---|---|---|---|---|"
     );
-    let mut cams: Vec<crate::collect::CameraStats> = Vec::new();
+    let mut cams: Vec<crate::harness::collect::CameraStats> = Vec::new();
     for st in &r.stages {
         if cams.len() < st.stats.cameras.len() {
             cams.resize(st.stats.cameras.len(), Default::default());

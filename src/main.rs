@@ -4,7 +4,6 @@ use clap::{Parser, Subcommand};
 
 mod abuse;
 mod bench;
-mod collect;
 mod curve;
 mod demo;
 mod experiments;

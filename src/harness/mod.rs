@@ -1,7 +1,11 @@
-//! The in-process harness of the demo and the experiments: a server on a task of this
-//! process ([`commonfate_server::startup::InProcessServer`]) and sim robots that talk to it
-//! over loopback HTTP with the worker's own daemon, client and spool — the same code a
-//! robot PC runs. The fast collection path without HTTP is [`crate::collect`].
+//! The in-process harness: a server on a task of this process
+//! ([`commonfate_server::startup::InProcessServer`]) and sim robots that talk to it over
+//! loopback HTTP with the worker's own daemon, client and spool — the same code a robot PC
+//! runs (the demo, the experiments) — and, in [`collect`], the fast collection path that runs
+//! the same robot, policy, segmentation and labeler in process without HTTP (`bench
+//! curve`).
+
+pub mod collect;
 
 use std::path::PathBuf;
 use std::time::Duration;
