@@ -187,14 +187,15 @@ impl ServerConfig {
             config: ServerConfig,
         }
         let data: PathBuf = data.into();
+        // `--data=PATH` in one argument: a path starting with `-` is not read as a flag.
+        let mut data_arg = std::ffi::OsString::from("--data=");
+        data_arg.push(data.as_os_str());
         let matches = Flags::command()
             .mut_args(|arg| arg.env(None))
             .try_get_matches_from([
-                std::ffi::OsStr::new("commonfate-server"),
-                std::ffi::OsStr::new("--addr"),
-                std::ffi::OsStr::new("127.0.0.1:0"),
-                std::ffi::OsStr::new("--data"),
-                data.as_os_str(),
+                std::ffi::OsString::from("commonfate-server"),
+                std::ffi::OsString::from("--addr=127.0.0.1:0"),
+                data_arg,
             ])
             .expect("the server's own defaults parse; this is a bug");
         Flags::from_arg_matches(&matches)

@@ -401,7 +401,11 @@ fn stored_label(
         .and_then(|v| v.as_str().map(str::to_string))
         .unwrap_or_default();
     let (bbox, rle, blob) = if ex.area > 0 {
-        debug_assert_eq!((ex.mask.width(), ex.mask.height()), (w, h));
+        assert_eq!(
+            (ex.mask.width(), ex.mask.height()),
+            (w, h),
+            "the labeler's mask has the image's size; this is a bug"
+        );
         let mask = &ex.mask;
         let png = mask_png(mask);
         let sha = sha256_hex(&png);

@@ -215,31 +215,47 @@ impl Registry {
             }
         };
         let (models_dir, into) = (self.models_dir.clone(), dest.clone());
-        blocking(move || {
+        let renamed = blocking(move || {
             if let Err(e) = std::fs::rename(&tmp, &into) {
                 let _ = std::fs::remove_dir_all(&tmp);
                 return Err(io(format!("renaming into {}", into.display()))(e));
             }
-            fsync_dir(&models_dir)
+            Ok(())
         })
-        .await?;
+        .await;
+        renamed?;
         let mut metrics = reg.metrics.clone();
         if let Some(m) = metrics.as_object_mut() {
             m.insert("probe_ms".into(), serde_json::json!(loaded.probe_ms));
         }
-        let id = self
-            .store
-            .insert_model_version(&NewModelVersion {
-                source: reg.source,
-                parent_id: reg.parent_id,
-                dir: name,
-                config,
-                interactions_seen: reg.interactions_seen,
-                data: reg.data,
-                metrics,
-                onnx_sha256: sha,
-            })
-            .await?;
+        // No row points at the directory until the insert: if syncing or the insert fails,
+        // the directory goes (a later start would not sweep it: its name has no dot).
+        let registered = async {
+            blocking(move || fsync_dir(&models_dir)).await?;
+            Ok::<_, RegistryError>(
+                self.store
+                    .insert_model_version(&NewModelVersion {
+                        source: reg.source,
+                        parent_id: reg.parent_id,
+                        dir: name,
+                        config,
+                        interactions_seen: reg.interactions_seen,
+                        data: reg.data,
+                        metrics,
+                        onnx_sha256: sha,
+                    })
+                    .await?,
+            )
+        }
+        .await;
+        let id = match registered {
+            Ok(id) => id,
+            Err(e) => {
+                let gone = dest.clone();
+                let _ = blocking(move || Ok(std::fs::remove_dir_all(gone))).await;
+                return Err(e);
+            }
+        };
         let version = self
             .store
             .get_model_version(id)

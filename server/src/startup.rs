@@ -140,7 +140,9 @@ impl Application {
     }
 }
 
-/// A server running on a task of this process ([`Application::spawn`]).
+/// A server running on a task of this process ([`Application::spawn`]). Keep it until
+/// [`InProcessServer::stop`]: dropping it drops the stop channel, which starts the graceful
+/// shutdown at once.
 #[derive(Debug)]
 pub struct InProcessServer {
     /// `http://ADDR`.

@@ -54,9 +54,10 @@ pub struct CollectOptions {
     pub label: LabelConfig,
     /// The simulated world.
     pub world: WorldConfig,
-    /// Positives kept: each collector thread keeps a uniform reservoir of its share
-    /// (`usize::MAX`: all). At ≈ 0.45 MB per positive a 12,000-interaction stage would
-    /// otherwise hold ~40,000 of them (18 GB).
+    /// Positives kept: a uniform sample of at most this many (`usize::MAX`: all). Each
+    /// collector thread keeps a reservoir of this size and the threads' samples merge into
+    /// one, so a collection holds at most `workers ×` this many at once. At ≈ 0.45 MB per
+    /// positive a 12,000-interaction stage would otherwise hold ~40,000 of them (18 GB).
     pub keep_positives: usize,
     /// Background windows kept, the same way.
     pub keep_backgrounds: usize,
@@ -318,14 +319,20 @@ pub fn collect(
             .collect()
     });
     let mut out = Collected::default();
+    let mut positives = Reservoir::new(opts.keep_positives);
+    let mut backgrounds = Reservoir::new(opts.keep_backgrounds);
+    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x6d65_7267_6500);
     for r in results {
         let r = r?;
-        out.positives.extend(r.positives);
-        out.positives_seen += r.positives_seen;
-        out.backgrounds.extend(r.backgrounds);
-        out.backgrounds_seen += r.backgrounds_seen;
+        // Each thread's sample is uniform over its own stream: merged, uniform over all.
+        positives.merge(r.positives, r.positives_seen, &mut rng);
+        backgrounds.merge(r.backgrounds, r.backgrounds_seen, &mut rng);
         out.stats.add(&r.stats);
     }
+    out.positives_seen = positives.seen();
+    out.positives = positives.items;
+    out.backgrounds_seen = backgrounds.seen();
+    out.backgrounds = backgrounds.items;
     out.stats.seconds = started.elapsed().as_secs_f64();
     Ok(out)
 }
@@ -368,10 +375,9 @@ fn collect_one(
         },
         ..Collected::default()
     };
-    // This thread's share of what the collection keeps, sampled uniformly from its stream.
-    let share = |cap: usize| cap.div_ceil(opts.workers.max(1));
-    let mut positives = Reservoir::new(share(opts.keep_positives));
-    let mut backgrounds = Reservoir::new(share(opts.keep_backgrounds));
+    // A uniform sample of this thread's stream, as large as the collection keeps.
+    let mut positives = Reservoir::new(opts.keep_positives);
+    let mut backgrounds = Reservoir::new(opts.keep_backgrounds);
     let mut keep_rng = ChaCha8Rng::seed_from_u64(seed ^ 0x0005_a4b1_e000);
     let mut since_reset = 0u32;
     for i in 0..n {

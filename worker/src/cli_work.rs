@@ -29,6 +29,11 @@ pub enum RobotKind {
     Http,
 }
 
+/// Why `--robot sim` is refused by a worker built without the `sim` feature.
+#[cfg(not(feature = "sim"))]
+const NO_SIMULATOR: &str = "this worker was built without the simulator: use --robot http \
+    --bridge URL, or build it with `--features sim` (the `commonfate work` command has it)";
+
 /// The default `--robot`: the simulator where it is built in, else the bridge.
 const DEFAULT_ROBOT: &str = if cfg!(feature = "sim") { "sim" } else { "http" };
 
@@ -128,6 +133,10 @@ pub fn init_tracing() {
 
 /// Runs the worker until its interactions are done and uploaded, or SIGINT/SIGTERM.
 pub fn run(args: WorkArgs) -> anyhow::Result<()> {
+    #[cfg(not(feature = "sim"))]
+    if args.robot == RobotKind::Sim {
+        anyhow::bail!(NO_SIMULATOR);
+    }
     let spool = Spool::open(&args.spool)
         .with_context(|| format!("opening the spool {}", args.spool.display()))?;
     let waiting = spool.len()?;
@@ -170,10 +179,7 @@ pub fn run(args: WorkArgs) -> anyhow::Result<()> {
     };
     match args.robot {
         #[cfg(not(feature = "sim"))]
-        RobotKind::Sim => anyhow::bail!(
-            "this worker was built without the simulator: use --robot http --bridge URL, \
-             or build it with `--features sim` (the `commonfate work` command has it)"
-        ),
+        RobotKind::Sim => anyhow::bail!(NO_SIMULATOR),
         #[cfg(feature = "sim")]
         RobotKind::Sim => {
             let world = match &args.world_config {

@@ -479,7 +479,8 @@ pub async fn get_view_image(
         ExampleKind::Pick => view.pick,
         ExampleKind::Place => view.place,
     };
-    let png = blocking(move || overlay_png(&base, &mask, point))
+    let (w, h) = (view.width, view.height);
+    let png = blocking(move || overlay_png(&base, (w, h), &mask, point))
         .await?
         .map_err(|e| ApiError::Internal(anyhow::anyhow!("overlay: {e}")))?;
     Ok(image_response(png))
@@ -503,12 +504,12 @@ fn image_response(bytes: Vec<u8>) -> Response {
 /// The image with the mask tinted green and a red cross at `point`.
 fn overlay_png(
     base: &[u8],
+    (width, height): (u32, u32),
     mask: &Mask,
     point: [f64; 2],
 ) -> Result<Vec<u8>, crate::imageio::DecodeError> {
     // The stored view's own size is the most its image may declare.
-    let limits =
-        crate::imageio::PixelLimits::at_most(u64::from(mask.width()) * u64::from(mask.height()));
+    let limits = crate::imageio::PixelLimits::at_most(u64::from(width) * u64::from(height));
     let mut img = crate::imageio::decode_sniffed(base, &limits)?;
     let (w, h) = img.dimensions();
     for y in 0..h.min(mask.height()) {
