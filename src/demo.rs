@@ -171,6 +171,9 @@ pub struct DemoReport {
     pub training: serde_json::Value,
     /// Machine description.
     pub machine: String,
+    /// The backend training ran on (pretraining and every retraining), e.g. "flex (…)".
+    #[serde(default)]
+    pub training_backend: String,
 }
 
 /// The sim test and validation splits a run evaluates every model on.
@@ -271,6 +274,13 @@ fn style(template: &str) -> anyhow::Result<ProgressStyle> {
     ProgressStyle::with_template(template).context("progress bar template")
 }
 
+/// What the demo's training (pretraining and the scheduler's runs) computes on: the
+/// default backend of this build.
+fn training_backend() -> String {
+    let cfg = commonfate_model::train::TrainConfig::default();
+    cfg.backend.describe(cfg.threads)
+}
+
 /// `N cores, M GiB, arch` of this machine, for reports.
 pub fn machine() -> String {
     let cores = std::thread::available_parallelism()
@@ -355,6 +365,7 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
     check_args(&args)?;
     prepare_out(&args.out, args.force)?;
     let ui = Ui::new()?;
+    crate::progress::println(&ui.status, format!("training on {}", training_backend()));
     let (evaluator, bottom_up) = render_sets(&args, &ui)?;
     let model0 = pretrain(&args, &ui)?;
     let rt = tokio::runtime::Builder::new_multi_thread()
@@ -746,6 +757,7 @@ fn finish(
         pick_rates,
         training,
         machine: machine(),
+        training_backend: training_backend(),
     })
 }
 

@@ -1,6 +1,7 @@
 //! commonfate learner: the DeepMask-style network, its training with the robust set loss,
 //! ONNX export, the tract runtime with the proposal engine, and evaluation.
 
+pub mod backend;
 pub mod bottom_up;
 pub mod config;
 pub mod data;
@@ -12,6 +13,8 @@ pub mod loss;
 pub mod net;
 pub mod proposals;
 pub mod runtime;
+#[cfg(feature = "tch")]
+pub mod torch_train;
 pub mod train;
 pub mod train_bench;
 pub mod train_cli;

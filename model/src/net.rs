@@ -294,9 +294,26 @@ impl Net {
         self.mask(window, fine).reshape([b, m * m])
     }
 
-    /// Number of scalar parameters.
+    /// Number of scalar values the module records: the trainable parameters plus batch
+    /// norm's running means and variances.
     pub fn parameters(&self) -> usize {
         self.num_params()
+    }
+
+    /// Number of trainable scalar parameters (what `sum(p.numel() for p in
+    /// net.parameters())` counts in PyTorch): [`Self::parameters`] without the two running
+    /// statistics per channel of every batch norm.
+    pub fn trainable_parameters(&self) -> usize {
+        let blocks = self.blocks.iter().flat_map(|b| {
+            [Some(&b.conv1), Some(&b.conv2), b.down.as_ref()]
+                .into_iter()
+                .flatten()
+        });
+        let running: usize = std::iter::once(&self.stem)
+            .chain(blocks)
+            .map(|c| 2 * c.bn.gamma.val().dims()[0])
+            .sum();
+        self.num_params() - running
     }
 }
 
@@ -304,6 +321,15 @@ impl Net {
 mod tests {
     use super::*;
     use burn::tensor::Distribution;
+
+    #[test]
+    fn trainable_parameters_leave_out_the_running_statistics() {
+        let net = Net::new(&NetConfig::fast(), &Device::flex()).unwrap();
+        // The fast preset's 10 batch norms have 744 channels in all; PyTorch counts
+        // 1,391,250 trainable parameters for the same network (model/bench/torch_bench.py).
+        assert_eq!(net.parameters() - net.trainable_parameters(), 2 * 744);
+        assert_eq!(net.trainable_parameters(), 1_391_250);
+    }
 
     #[test]
     fn shapes_follow_the_contract() {

@@ -26,6 +26,7 @@ use burn::optim::{AdamWConfig, GradientsAccumulator, GradientsParams, ModuleOpti
 use burn::tensor::{Device, Tensor, TensorData};
 use serde::{Deserialize, Serialize};
 
+use crate::backend::TrainBackend;
 use crate::config::NetConfig;
 use crate::data::{BatchKind, DataInfo, Dataset, Loader, Sampler, SamplingConfig};
 use crate::error::ModelError;
@@ -103,6 +104,10 @@ pub struct TrainConfig {
     /// set loss takes over. 0 = the robust set loss from the first step.
     #[serde(default, skip_serializing_if = "is_zero")]
     pub rsl_after: f64,
+    /// The burn backend the run computes on (see [`TrainBackend`]). A `train.json` without
+    /// it was trained on Flex.
+    #[serde(default = "TrainBackend::legacy")]
+    pub backend: TrainBackend,
 }
 
 fn is_zero(v: &f64) -> bool {
@@ -136,6 +141,7 @@ impl Default for TrainConfig {
             threads: 2,
             max_seconds: None,
             rsl_after: 0.0,
+            backend: TrainBackend::best(),
         }
     }
 }
@@ -182,6 +188,7 @@ impl TrainConfig {
         if self.threads == 0 {
             return Err(ModelError::Config("threads must be at least 1".into()));
         }
+        self.backend.check()?;
         if !(0.0..=180.0).contains(&self.sampling.rotate) {
             return Err(ModelError::Config(format!(
                 "rotate must be 0..=180 degrees, got {}",
@@ -517,19 +524,35 @@ fn optimizer(cfg: &TrainConfig) -> ModuleOptimizer {
 /// The training state: network, optimizer and the running losses. Exposed so tests and the
 /// scheduler can drive training one step at a time.
 pub struct Trainer {
-    net: Net,
-    optim: ModuleOptimizer,
+    engine: Engine,
     cfg: TrainConfig,
-    device: Device,
+    /// The network's mask side M.
+    mask_size: usize,
     step: usize,
     score_loss: Option<f64>,
     mask_loss: Option<f64>,
+    /// Share of the run done, when the caller tracks it (a time budget); else steps / steps.
+    progress: Option<f64>,
+}
+
+/// What computes the steps of a [`Trainer`].
+enum Engine {
+    /// burn on Flex, each batch split over shards.
+    Flex(Box<FlexTrainer>),
+    /// LibTorch through `tch`.
+    #[cfg(feature = "tch")]
+    Tch(Box<crate::torch_train::TorchTrainer>),
+}
+
+/// burn on Flex: the network on the autodiff device, its optimizer and the shard threads.
+struct FlexTrainer {
+    net: Net,
+    optim: ModuleOptimizer,
+    device: Device,
     /// Threads for the shards after the first. They live as long as the trainer: burn's
     /// batch-norm running statistics are kept per thread id and merged when the same thread
     /// comes back, so a fresh thread per step would never fold its update in.
     workers: Vec<ShardWorker>,
-    /// Share of the run done, when the caller tracks it (a time budget); else steps / steps.
-    progress: Option<f64>,
 }
 
 impl std::fmt::Debug for Trainer {
@@ -541,23 +564,26 @@ impl std::fmt::Debug for Trainer {
 }
 
 impl Trainer {
-    /// A trainer for `net` (moved to the autodiff device).
+    /// A trainer for `net` on the backend of `cfg`.
     pub fn new(net: Net, cfg: &TrainConfig) -> Result<Self, ModelError> {
         cfg.validate()?;
-        let device = Device::flex().autodiff();
-        let net = net.to_device(&device).train();
-        let workers = (1..cfg.threads)
-            .map(|i| ShardWorker::spawn(i, device.clone()))
-            .collect::<Result<_, _>>()?;
+        let mask_size = net.config().mask_size;
+        let engine = match cfg.backend {
+            TrainBackend::Flex => Engine::Flex(Box::new(FlexTrainer::new(net, cfg)?)),
+            #[cfg(feature = "tch")]
+            TrainBackend::Tch => {
+                Engine::Tch(Box::new(crate::torch_train::TorchTrainer::new(net, cfg)?))
+            }
+            #[cfg(not(feature = "tch"))]
+            TrainBackend::Tch => unreachable!("validate refuses a backend the build lacks"),
+        };
         Ok(Self {
-            net,
-            optim: optimizer(cfg),
+            engine,
             cfg: cfg.clone(),
-            device,
+            mask_size,
             step: 0,
             score_loss: None,
             mask_loss: None,
-            workers,
             progress: None,
         })
     }
@@ -568,15 +594,8 @@ impl Trainer {
         self.progress = Some(progress);
     }
 
-    /// The network as trained so far.
-    pub fn net(&self) -> &Net {
-        &self.net
-    }
-
-    /// One optimizer step on `batch`: the batch is cut into `threads` interleaved shards whose
-    /// gradients are computed at once (the first on this thread, the others on the trainer's
-    /// worker threads), each shard's loss weighted by its share of the batch so the summed
-    /// gradient is the gradient of the batch mean, and applied together.
+    /// One optimizer step on `batch` (see [`FlexTrainer::step`] for how Flex splits it; on
+    /// LibTorch the whole batch is one graph).
     pub fn step(&mut self, batch: &crate::data::Batch) -> Result<LogEntry, ModelError> {
         let start = Instant::now();
         let (b, s) = (batch.size, batch.crop);
@@ -587,7 +606,7 @@ impl Trainer {
                 batch.images.len()
             )));
         }
-        let m2 = self.net.config().mask_size.pow(2);
+        let m2 = self.mask_size.pow(2);
         match batch.kind {
             BatchKind::Score if batch.labels.len() != b => {
                 return Err(ModelError::Input(format!(
@@ -613,6 +632,68 @@ impl Trainer {
         } else {
             self.cfg.loss
         };
+        let (value, satisfied) = match &mut self.engine {
+            Engine::Flex(f) => f.step(batch, lr, loss)?,
+            #[cfg(feature = "tch")]
+            Engine::Tch(t) => t.step(batch, lr, loss)?,
+        };
+        match batch.kind {
+            BatchKind::Score => self.score_loss = Some(value),
+            BatchKind::Mask => self.mask_loss = Some(value),
+        }
+        self.step += 1;
+        Ok(LogEntry {
+            step: self.step,
+            loss: value,
+            score_loss: self.score_loss,
+            mask_loss: self.mask_loss,
+            kind: batch.kind,
+            samples_per_s: b as f64 / start.elapsed().as_secs_f64().max(1e-9),
+            lr,
+            rsl_satisfied: satisfied,
+            elapsed_s: 0.0,
+        })
+    }
+
+    /// The trained network without autodiff (for export and inference), on Flex.
+    pub fn finish(self) -> Result<Net, ModelError> {
+        match self.engine {
+            Engine::Flex(f) => Ok(f.net.valid()),
+            #[cfg(feature = "tch")]
+            Engine::Tch(t) => t.finish(),
+        }
+    }
+}
+
+impl FlexTrainer {
+    fn new(net: Net, cfg: &TrainConfig) -> Result<Self, ModelError> {
+        let device = Device::flex().autodiff();
+        let net = net.to_device(&device).train();
+        let workers = (1..cfg.threads)
+            .map(|i| ShardWorker::spawn(i, device.clone()))
+            .collect::<Result<_, _>>()?;
+        Ok(Self {
+            net,
+            optim: optimizer(cfg),
+            device,
+            workers,
+        })
+    }
+
+    /// One optimizer step at `lr`: the batch is cut into `threads` interleaved shards whose
+    /// gradients are computed at once (the first on this thread, the others on the worker
+    /// threads), each shard's loss weighted by its share of the batch so the summed gradient
+    /// is the gradient of the batch mean, and applied together. Returns the loss and, for
+    /// robust set loss steps, the share of IoU constraints met.
+    fn step(
+        &mut self,
+        batch: &crate::data::Batch,
+        lr: f64,
+        loss: MaskLoss,
+    ) -> Result<(f64, Option<f64>), ModelError> {
+        let (b, s) = (batch.size, batch.crop);
+        let px = 3 * s * s;
+        let m2 = self.net.config().mask_size.pow(2);
         let shards = (self.workers.len() + 1).min(b);
         let mut jobs = shard_indices(b, shards).into_iter().map(|idx| {
             // A shard on another thread needs its own autodiff graph (one graph shared
@@ -666,27 +747,7 @@ impl Trainer {
         // The optimizer consumes the module and hands back the updated one.
         let net = self.net.clone();
         self.net = self.optim.step(lr, net, acc.grads());
-        match batch.kind {
-            BatchKind::Score => self.score_loss = Some(value),
-            BatchKind::Mask => self.mask_loss = Some(value),
-        }
-        self.step += 1;
-        Ok(LogEntry {
-            step: self.step,
-            loss: value,
-            score_loss: self.score_loss,
-            mask_loss: self.mask_loss,
-            kind: batch.kind,
-            samples_per_s: b as f64 / start.elapsed().as_secs_f64().max(1e-9),
-            lr,
-            rsl_satisfied: satisfied,
-            elapsed_s: 0.0,
-        })
-    }
-
-    /// The trained network without autodiff (for export and inference).
-    pub fn finish(self) -> Net {
-        self.net.valid()
+        Ok((value, satisfied))
     }
 }
 
@@ -725,6 +786,7 @@ pub fn train(
             out.display()
         )));
     }
+    // Every backend starts from a burn network: initialised (seeded) or loaded on Flex.
     let device = Device::flex().autodiff();
     let net = match &opts.init {
         // Loaded on the plain device: `Trainer::new` moves it to autodiff, where loading
@@ -769,7 +831,7 @@ pub fn train(
     }
     drop(loader);
     let seconds = start.elapsed().as_secs_f64();
-    let net = trainer.finish();
+    let net = trainer.finish()?;
     let steps = log.len();
     let manifest = DataManifest {
         data: data.info(),

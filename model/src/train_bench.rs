@@ -12,6 +12,7 @@ use clap::Args;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
+use crate::backend::TrainBackend;
 use crate::config::NetConfig;
 use crate::data::{
     BatchKind, DataSource, Dataset, Sampler, SamplingConfig, TrainImage, TrainSet, synthetic,
@@ -32,15 +33,186 @@ pub struct TrainBenchArgs {
     /// Batch size.
     #[arg(long, default_value_t = 32)]
     pub batch: usize,
-    /// Timed steps per batch kind and loss (after one warm-up step).
+    /// Timed steps per batch kind and loss (after --warmup untimed ones).
     #[arg(long, default_value_t = 5)]
     pub steps: usize,
+    /// Untimed steps before each timing (allocator and kernel caches warm up; PyTorch's
+    /// first steps are several times slower than later ones).
+    #[arg(long, default_value_t = 3)]
+    pub warmup: usize,
     /// Skip the training-step timing (search and loader only).
     #[arg(long)]
     pub no_steps: bool,
     /// Threads each step's batch is split over.
     #[arg(long, default_value_t = TrainConfig::default().threads)]
     pub threads: usize,
+    /// The backend the steps run on (flex, or tch in a build with the `tch` feature).
+    #[arg(long, value_enum, default_value_t = TrainConfig::default().backend)]
+    pub backend: TrainBackend,
+    /// Also time the same network in a reference framework, after commonfate's steps, and
+    /// print both side by side with their ratio. `torch` runs model/bench/torch_bench.py
+    /// (embedded in the binary) with `python3` (or $COMMONFATE_PYTHON); it needs
+    /// `pip install torch` and is skipped with a message when PyTorch is missing.
+    #[arg(long, value_enum)]
+    pub reference: Option<Reference>,
+    /// The reference's variants to time (comma-separated): eager, channels_last, compile
+    /// (channels_last with torch.compile). The ratio is against the first.
+    #[arg(long, default_value = "eager")]
+    pub reference_variants: String,
+}
+
+/// A reference implementation of the network to time beside commonfate's.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum Reference {
+    /// PyTorch on the CPU (model/bench/torch_bench.py).
+    Torch,
+}
+
+/// The PyTorch twin of the network, shipped inside the binary so `bench train --reference
+/// torch` works from any directory.
+const TORCH_BENCH: &str = include_str!("../bench/torch_bench.py");
+
+/// Mean seconds per step of one step kind of the reference.
+#[derive(Debug, Clone, serde::Deserialize)]
+struct ReferenceTimes {
+    score_s: f64,
+    mask_s: f64,
+}
+
+/// What `torch_bench.py` prints.
+#[derive(Debug, Clone, serde::Deserialize)]
+struct ReferenceRun {
+    torch: String,
+    threads: usize,
+    parameters: usize,
+    variants: std::collections::BTreeMap<String, ReferenceTimes>,
+}
+
+/// Runs the PyTorch reference on `cfg`; `Ok(None)` (with the reason printed) when Python or
+/// PyTorch is missing.
+fn run_torch_reference(
+    cfg: &NetConfig,
+    args: &TrainBenchArgs,
+) -> anyhow::Result<Option<(ReferenceRun, Vec<String>)>> {
+    let dir = tempfile::tempdir().context("temporary directory for the reference")?;
+    let script = dir.path().join("torch_bench.py");
+    std::fs::write(&script, TORCH_BENCH).context("writing torch_bench.py")?;
+    let config = dir.path().join("config.json");
+    std::fs::write(&config, serde_json::to_string_pretty(cfg)?).context("writing config.json")?;
+    let python = std::env::var("COMMONFATE_PYTHON").unwrap_or_else(|_| "python3".into());
+    let variants: Vec<String> = args
+        .reference_variants
+        .split(',')
+        .map(|v| v.trim().to_string())
+        .filter(|v| !v.is_empty())
+        .collect();
+    let output = match std::process::Command::new(&python)
+        .arg(&script)
+        .arg("--config")
+        .arg(&config)
+        .args(["--batch", &args.batch.to_string()])
+        .args(["--steps", &args.steps.to_string()])
+        .args(["--warmup", &args.warmup.to_string()])
+        .args(["--threads", &args.threads.to_string()])
+        .args(["--variants", &variants.join(",")])
+        .stderr(std::process::Stdio::inherit())
+        .output()
+    {
+        Ok(o) => o,
+        Err(e) => {
+            println!("\nPyTorch reference skipped: cannot run {python}: {e}");
+            return Ok(None);
+        }
+    };
+    if output.status.code() == Some(3) {
+        println!(
+            "\nPyTorch reference skipped: PyTorch is not installed for {python} (pip install torch)"
+        );
+        return Ok(None);
+    }
+    anyhow::ensure!(
+        output.status.success(),
+        "the PyTorch reference failed ({})",
+        output.status
+    );
+    let text = String::from_utf8_lossy(&output.stdout);
+    let line = text.lines().last().unwrap_or_default();
+    let run: ReferenceRun = serde_json::from_str(line)
+        .with_context(|| format!("reading the PyTorch reference's output {line:?}"))?;
+    Ok(Some((run, variants)))
+}
+
+/// Prints commonfate's step times beside the reference's, with commonfate / reference.
+fn print_side_by_side(
+    cfg: &NetConfig,
+    args: &TrainBenchArgs,
+    parameters: usize,
+    ours: &StepTimes,
+    reference: &ReferenceRun,
+    variants: &[String],
+) {
+    println!();
+    println!(
+        "Side by side: {} preset, batch {} at crop {}², forward + backward + AdamW, {} timed \
+         steps after {} untimed ones, {} threads",
+        cfg.preset,
+        args.batch,
+        cfg.crop(),
+        args.steps,
+        args.warmup,
+        args.threads
+    );
+    let same = if reference.parameters == parameters {
+        "same"
+    } else {
+        "DIFFERENT"
+    };
+    println!(
+        "trainable parameters: commonfate {parameters}, PyTorch {} ({same}); PyTorch {} on {} \
+         threads",
+        reference.parameters, reference.torch, reference.threads
+    );
+    println!();
+    let mut header = format!("| step | commonfate ({}) |", args.backend);
+    let mut rule = "|---|---|".to_string();
+    for v in variants {
+        header += &format!(" PyTorch {v} |");
+        rule += "---|";
+    }
+    header += &format!(" ratio (commonfate / PyTorch {}) |", variants[0]);
+    rule += "---|";
+    println!("{header}");
+    println!("{rule}");
+    for (name, mine, pick) in [
+        (
+            "score",
+            ours.score,
+            (|t: &ReferenceTimes| t.score_s) as fn(&ReferenceTimes) -> f64,
+        ),
+        ("mask (ce)", ours.mask_ce, |t: &ReferenceTimes| t.mask_s),
+    ] {
+        let mut row = format!("| {name} | {:.1} ms |", mine * 1e3);
+        for v in variants {
+            match reference.variants.get(v) {
+                Some(t) => row += &format!(" {:.1} ms |", pick(t) * 1e3),
+                None => row += " - |",
+            }
+        }
+        let ratio = reference
+            .variants
+            .get(&variants[0])
+            .map(|t| format!("{:.2}", mine / pick(t)))
+            .unwrap_or_else(|| "-".into());
+        row += &format!(" {ratio} |");
+        println!("{row}");
+    }
+}
+
+/// commonfate's mean seconds per step, by kind.
+#[derive(Debug, Clone, Copy, Default)]
+struct StepTimes {
+    score: f64,
+    mask_ce: f64,
 }
 
 /// Mean seconds of the latent target search over a batch of `n` M×M masks.
@@ -120,15 +292,29 @@ pub fn run(args: TrainBenchArgs) -> anyhow::Result<()> {
             (reps * args.batch) as f64 / secs
         );
     }
+    anyhow::ensure!(
+        args.reference.is_none() || !args.no_steps,
+        "--reference compares training steps: it cannot go with --no-steps"
+    );
+    args.backend.check()?;
+    let mut times = StepTimes::default();
+    let mut parameters = 0;
     if !args.no_steps {
         let net = Net::new(&cfg, &burn::tensor::Device::flex())?;
-        println!("| parameters ({}) | {} |", cfg.preset, net.parameters());
+        parameters = net.trainable_parameters();
+        println!("| backend | {} |", args.backend.describe(args.threads));
+        println!(
+            "| trainable parameters ({}) | {} |",
+            cfg.preset,
+            net.trainable_parameters()
+        );
         for loss in [MaskLoss::Ce, MaskLoss::Rsl(RslParams::default())] {
             let train = TrainConfig {
                 batch: args.batch,
                 loss,
                 warmup: 0,
                 threads: args.threads,
+                backend: args.backend,
                 ..TrainConfig::default()
             };
             let mut trainer = Trainer::new(net.clone(), &train)?;
@@ -137,12 +323,19 @@ pub fn run(args: TrainBenchArgs) -> anyhow::Result<()> {
                     continue; // score steps do not depend on the mask loss
                 }
                 let batch = sampler.batch(kind, args.batch);
-                trainer.step(&batch)?;
+                for _ in 0..args.warmup {
+                    trainer.step(&batch)?;
+                }
                 let start = Instant::now();
                 for _ in 0..args.steps {
                     trainer.step(&batch)?;
                 }
                 let per = start.elapsed().as_secs_f64() / args.steps as f64;
+                match (kind, loss) {
+                    (BatchKind::Score, _) => times.score = per,
+                    (BatchKind::Mask, MaskLoss::Ce) => times.mask_ce = per,
+                    _ => {}
+                }
                 let name = match (kind, loss) {
                     (BatchKind::Score, _) => "score".to_string(),
                     (BatchKind::Mask, MaskLoss::Ce) => "mask, ce".to_string(),
@@ -159,6 +352,11 @@ pub fn run(args: TrainBenchArgs) -> anyhow::Result<()> {
     }
     if let Some(mib) = peak_rss_mib() {
         println!("| peak RSS | {mib:.0} MiB |");
+    }
+    if args.reference == Some(Reference::Torch)
+        && let Some((run, variants)) = run_torch_reference(&cfg, &args)?
+    {
+        print_side_by_side(&cfg, &args, parameters, &times, &run, &variants);
     }
     Ok(())
 }

@@ -8,6 +8,7 @@ use anyhow::Context;
 use clap::{Args, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
 
+use crate::backend::TrainBackend;
 use crate::config::NetConfig;
 use crate::data::{DataSource, Dataset, SamplingConfig};
 use crate::loss::{MaskLoss, RslParams};
@@ -126,6 +127,10 @@ pub struct TrainArgs {
     /// burn's own ops keep barely more than one core busy at batch 32).
     #[arg(long, default_value_t = TrainConfig::default().threads)]
     pub threads: usize,
+    /// The backend training computes on: flex (burn's Rust CPU backend) or tch (LibTorch,
+    /// in a build with the `tch` feature, whose default it then is; see docs/training.md).
+    #[arg(long, value_enum, default_value_t = TrainConfig::default().backend)]
+    pub backend: TrainBackend,
     /// Rotate each crop (and its mask) by up to ± this many degrees (default 45 with
     /// --augment full, 0 with basic; 0 = off). Overrides either --augment.
     #[arg(long)]
@@ -201,6 +206,7 @@ impl TrainArgs {
             threads: self.threads,
             max_seconds: self.minutes.map(|m| m * 60.0),
             rsl_after: self.rsl_after,
+            backend: self.backend,
             ..TrainConfig::default()
         }
     }
@@ -265,7 +271,7 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
     let set = set.context("no --coco directory given")?;
     let info = set.info();
     eprintln!(
-        "training {} ({} images, {} objects), preset {}, loss {:?}, {} steps of {}{}",
+        "training {} ({} images, {} objects), preset {}, loss {:?}, {} steps of {}{}, on {}",
         args.out.display(),
         info.images,
         info.objects,
@@ -279,7 +285,8 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
         cfg.batch,
         cfg.max_seconds
             .map(|t| format!(" or {:.1} minutes, whichever ends first", t / 60.0))
-            .unwrap_or_default()
+            .unwrap_or_default(),
+        cfg.backend.describe(cfg.threads)
     );
     let bar = ProgressBar::new(cfg.steps as u64);
     bar.set_style(

@@ -2,8 +2,8 @@
 
 use std::sync::Arc;
 
-use burn::module::Module;
 use burn::tensor::{Device, Distribution, Tensor};
+use commonfate_model::backend::TrainBackend;
 use commonfate_model::config::NetConfig;
 use commonfate_model::data::{BatchKind, Sampler, SamplingConfig, TrainImage, TrainSet, synthetic};
 use commonfate_model::export::{MASK_FILE, TRUNK_FILE, export_onnx};
@@ -28,8 +28,9 @@ fn max_abs_diff(a: &[f32], b: &[f32]) -> f32 {
         .fold(0.0, f32::max)
 }
 
-/// A tiny network with non-trivial weights and batch-norm statistics (a few training steps).
-fn trained_tiny(cfg: NetConfig) -> Net {
+/// A tiny network with non-trivial weights and batch-norm statistics (a few training steps
+/// on `backend`), on the Flex device.
+fn trained_tiny(cfg: NetConfig, backend: TrainBackend) -> Net {
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
     let images = (0..3)
         .map(|i| {
@@ -43,33 +44,72 @@ fn trained_tiny(cfg: NetConfig) -> Net {
     let train = TrainConfig {
         lr: 0.01,
         warmup: 0,
+        backend,
         ..TrainConfig::default()
     };
     let mut trainer = Trainer::new(net, &train).unwrap();
     for kind in [BatchKind::Score, BatchKind::Mask, BatchKind::Score] {
         trainer.step(&sampler.batch(kind, 8)).unwrap();
     }
-    trainer.finish().to_device(&Device::flex())
+    trainer.finish().unwrap()
 }
 
 #[test]
 fn tract_runs_the_exported_graphs_like_burn() {
     // tiny refines its masks with the stride-4 `fine` features.
     assert!(NetConfig::tiny().refine_channels > 0);
-    check_parity(NetConfig::tiny());
+    check_parity(NetConfig::tiny(), TrainBackend::Flex);
+}
+
+/// A network trained on LibTorch exports graphs that tract runs like burn (the twin's own
+/// agreement with burn is tested in `torch_train`).
+#[cfg(feature = "tch")]
+#[test]
+fn graphs_of_a_network_trained_on_libtorch_match_too() {
+    let before = Net::new(&NetConfig::tiny(), &Device::flex()).unwrap();
+    let net = check_parity(NetConfig::tiny(), TrainBackend::Tch);
+    // Training changed the weights (they came back from LibTorch).
+    let w = |n: &Net| {
+        n.mask_fc1
+            .weight
+            .val()
+            .to_data()
+            .try_to_vec::<f32>()
+            .unwrap()
+    };
+    assert_ne!(w(&before), w(&net));
+}
+
+#[test]
+fn a_backend_the_build_lacks_is_refused_before_training() {
+    let train = TrainConfig {
+        backend: TrainBackend::Tch,
+        ..TrainConfig::default()
+    };
+    let net = Net::new(&NetConfig::tiny(), &Device::flex()).unwrap();
+    let made = Trainer::new(net, &train);
+    assert_eq!(made.is_ok(), cfg!(feature = "tch"));
+    if let Err(e) = made {
+        assert!(e.to_string().contains("--features tch"), "{e}");
+    }
 }
 
 #[test]
 fn tract_runs_the_exported_graphs_like_burn_without_refinement() {
-    check_parity(NetConfig {
-        refine_channels: 0,
-        refine_hidden: 0,
-        ..NetConfig::tiny()
-    });
+    check_parity(
+        NetConfig {
+            refine_channels: 0,
+            refine_hidden: 0,
+            ..NetConfig::tiny()
+        },
+        TrainBackend::Flex,
+    );
 }
 
-fn check_parity(cfg: NetConfig) {
-    let net = trained_tiny(cfg);
+/// Checks the exported graphs of a tiny network trained on `backend` against burn on Flex;
+/// returns the network.
+fn check_parity(cfg: NetConfig, backend: TrainBackend) -> Net {
+    let net = trained_tiny(cfg, backend);
     let cfg = net.config().clone();
     let refine = cfg.refine_channels > 0;
     let dir = tempfile::tempdir().unwrap();
@@ -152,4 +192,5 @@ fn check_parity(cfg: NetConfig) {
     assert_eq!(out[0].shape(), &[3, 1, cfg.mask_size, cfg.mask_size]);
     let dm = max_abs_diff(&burn_m, &values(&out[0]));
     assert!(dm <= 1e-4, "mask differs by {dm}");
+    net
 }

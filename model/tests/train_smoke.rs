@@ -241,7 +241,7 @@ fn sharded_steps_keep_the_batch_norm_statistics() {
         for _ in 0..15 {
             trainer.step(&batch).unwrap();
         }
-        let mean = trainer.finish().stem.bn.running_mean.value();
+        let mean = trainer.finish().unwrap().stem.bn.running_mean.value();
         mean.into_data().try_to_vec::<f32>().unwrap()
     };
     let one = stats(1);
