@@ -379,6 +379,19 @@ fn value_info(name: &str, dims: &[Dim]) -> ValueInfoProto {
     }
 }
 
+/// The largest absolute difference between two outputs of the same graph (infinite when
+/// their lengths differ): the measure of the parity checks between burn, the exported
+/// graphs in tract and the LibTorch twin (≤ 1e-4).
+pub fn max_abs_diff(a: &[f32], b: &[f32]) -> f32 {
+    if a.len() != b.len() {
+        return f32::INFINITY;
+    }
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0, f32::max)
+}
+
 /// The `trunk.onnx` graph of `net`.
 pub fn trunk_model(net: &Net) -> Result<ModelProto, ModelError> {
     let net = net.valid();

@@ -460,15 +460,8 @@ impl TorchTrainer {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::export::max_abs_diff;
     use burn::tensor::Distribution;
-
-    fn max_abs_diff(a: &[f32], b: &[f32]) -> f32 {
-        assert_eq!(a.len(), b.len());
-        a.iter()
-            .zip(b)
-            .map(|(x, y)| (x - y).abs())
-            .fold(0.0, f32::max)
-    }
 
     #[test]
     fn the_twin_computes_what_the_burn_network_computes() {

@@ -6,7 +6,7 @@ use burn::tensor::{Device, Distribution, Tensor};
 use commonfate_model::backend::TrainBackend;
 use commonfate_model::config::NetConfig;
 use commonfate_model::data::{BatchKind, Sampler, SamplingConfig, TrainImage, TrainSet, synthetic};
-use commonfate_model::export::{MASK_FILE, TRUNK_FILE, export_onnx};
+use commonfate_model::export::{MASK_FILE, TRUNK_FILE, export_onnx, max_abs_diff};
 use commonfate_model::net::Net;
 use commonfate_model::train::{TrainConfig, Trainer};
 use rand::SeedableRng;
@@ -18,14 +18,6 @@ fn values(v: &tract_onnx::prelude::TValue) -> Vec<f32> {
         .as_slice::<f32>()
         .unwrap()
         .to_vec()
-}
-
-fn max_abs_diff(a: &[f32], b: &[f32]) -> f32 {
-    assert_eq!(a.len(), b.len());
-    a.iter()
-        .zip(b)
-        .map(|(x, y)| (x - y).abs())
-        .fold(0.0, f32::max)
 }
 
 /// A tiny network with non-trivial weights and batch-norm statistics (a few training steps

@@ -4,17 +4,10 @@
 use burn::tensor::{Device, Distribution, Tensor};
 use commonfate_model::config::NetConfig;
 use commonfate_model::export::export_onnx;
+use commonfate_model::export::max_abs_diff;
 use commonfate_model::net::Net;
 use commonfate_model::proposals::{ProposalEngine, ProposalOptions};
 use commonfate_model::runtime::{ModelRuntime, RuntimeOptions};
-
-fn max_abs_diff(a: &[f32], b: &[f32]) -> f32 {
-    assert_eq!(a.len(), b.len());
-    a.iter()
-        .zip(b)
-        .map(|(x, y)| (x - y).abs())
-        .fold(0.0, f32::max)
-}
 
 #[test]
 fn runtime_matches_burn_on_an_exported_model_dir() {
