@@ -72,11 +72,20 @@ pub enum Reference {
 /// torch` works from any directory.
 const TORCH_BENCH: &str = include_str!("../bench/torch_bench.py");
 
-/// Mean seconds per step of one step kind of the reference.
+/// Mean seconds per step of each step kind, for one reference variant.
 #[derive(Debug, Clone, serde::Deserialize)]
 struct ReferenceTimes {
     score_s: f64,
     mask_s: f64,
+}
+
+impl ReferenceTimes {
+    fn of(&self, kind: BatchKind) -> f64 {
+        match kind {
+            BatchKind::Score => self.score_s,
+            BatchKind::Mask => self.mask_s,
+        }
+    }
 }
 
 /// What `torch_bench.py` prints.
@@ -106,6 +115,10 @@ fn run_torch_reference(
         .map(|v| v.trim().to_string())
         .filter(|v| !v.is_empty())
         .collect();
+    anyhow::ensure!(
+        !variants.is_empty(),
+        "--reference-variants names no variant (eager, channels_last, compile)"
+    );
     let output = match std::process::Command::new(&python)
         .arg(&script)
         .arg("--config")
@@ -183,25 +196,21 @@ fn print_side_by_side(
     rule += "---|";
     println!("{header}");
     println!("{rule}");
-    for (name, mine, pick) in [
-        (
-            "score",
-            ours.score,
-            (|t: &ReferenceTimes| t.score_s) as fn(&ReferenceTimes) -> f64,
-        ),
-        ("mask (ce)", ours.mask_ce, |t: &ReferenceTimes| t.mask_s),
+    for (name, kind, mine) in [
+        ("score", BatchKind::Score, ours.score),
+        ("mask (ce)", BatchKind::Mask, ours.mask_ce),
     ] {
         let mut row = format!("| {name} | {:.1} ms |", mine * 1e3);
         for v in variants {
             match reference.variants.get(v) {
-                Some(t) => row += &format!(" {:.1} ms |", pick(t) * 1e3),
+                Some(t) => row += &format!(" {:.1} ms |", t.of(kind) * 1e3),
                 None => row += " - |",
             }
         }
         let ratio = reference
             .variants
             .get(&variants[0])
-            .map(|t| format!("{:.2}", mine / pick(t)))
+            .map(|t| format!("{:.2}", mine / t.of(kind)))
             .unwrap_or_else(|| "-".into());
         row += &format!(" {ratio} |");
         println!("{row}");
