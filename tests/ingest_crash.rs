@@ -4,6 +4,11 @@
 //! - every blob under its final name is complete (its bytes hash to its name),
 //! - re-sending every upload (acknowledged or not) completes the set with no duplicates.
 //!
+//! Once on the embedded SQLite store with one server, and once with two replicas on one
+//! PostgreSQL database (when `COMMONFATE_TEST_POSTGRES_URL` names a server: `.ci/run`
+//! starts one): uploads go to both, one replica is killed, and in the re-send every
+//! upload goes to both replicas at the same moment, so each key arrives twice at once.
+//!
 //! Talks plain HTTP/1.0 over std sockets (no client dependency).
 
 use std::collections::BTreeSet;
@@ -19,13 +24,15 @@ use common::{all_interactions, request, spawn_server};
 use commonfate_server::store::sha256_hex;
 use commonfate_server::synth::{SynthInteraction, multipart_body};
 
-fn start(data: &Path) -> (Child, String) {
-    spawn_server(
-        Command::new(env!("CARGO_BIN_EXE_commonfate"))
-            .args(["serve", "--data"])
-            .arg(data)
-            .args(["--addr", "127.0.0.1:0"]),
-    )
+fn start(data: &Path, database_url: Option<&str>) -> (Child, String) {
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_commonfate"));
+    cmd.args(["serve", "--data"])
+        .arg(data)
+        .args(["--addr", "127.0.0.1:0"]);
+    if let Some(url) = database_url {
+        cmd.args(["--database-url", url]);
+    }
+    spawn_server(&mut cmd)
 }
 
 fn upload(addr: &str, s: &SynthInteraction) -> std::io::Result<u16> {
@@ -43,6 +50,26 @@ fn upload(addr: &str, s: &SynthInteraction) -> std::io::Result<u16> {
 
 #[test]
 fn sigkill_during_uploads_loses_nothing_and_duplicates_nothing() {
+    crash_and_resend(None, 1);
+}
+
+#[test]
+fn two_replicas_on_postgres_lose_nothing_when_one_is_killed_and_store_each_key_once() {
+    let Some(server) = commonfate_server::store::testing::postgres_server() else {
+        eprintln!(
+            "COMMONFATE_TEST_POSTGRES_URL is not set: the PostgreSQL replica test is skipped"
+        );
+        return;
+    };
+    let url = tokio::runtime::Runtime::new().unwrap().block_on(
+        commonfate_server::store::testing::fresh_postgres_database(&server),
+    );
+    crash_and_resend(Some(&url), 2);
+}
+
+/// Uploads to `replicas` servers on one data directory (and database), SIGKILLs the first
+/// a third of the way, restarts it, and checks and completes the set.
+fn crash_and_resend(database_url: Option<&str>, replicas: usize) {
     let dir = tempfile::tempdir().unwrap();
     let data = dir.path().join("data");
     const N: usize = 36;
@@ -52,20 +79,22 @@ fn sigkill_during_uploads_loses_nothing_and_duplicates_nothing() {
             .collect(),
     );
 
-    let (mut child, addr) = start(&data);
+    let mut servers: Vec<(Child, String)> =
+        (0..replicas).map(|_| start(&data, database_url)).collect();
+    let addrs: Vec<String> = servers.iter().map(|(_, a)| a.clone()).collect();
     let acked = Arc::new(Mutex::new(BTreeSet::new()));
     let next = Arc::new(AtomicUsize::new(0));
     let threads: Vec<_> = (0..3)
         .map(|_| {
-            let (uploads, acked, next, addr) =
-                (uploads.clone(), acked.clone(), next.clone(), addr.clone());
+            let (uploads, acked, next, addrs) =
+                (uploads.clone(), acked.clone(), next.clone(), addrs.clone());
             std::thread::spawn(move || {
                 loop {
                     let i = next.fetch_add(1, Ordering::SeqCst);
                     if i >= N {
                         return;
                     }
-                    match upload(&addr, &uploads[i]) {
+                    match upload(&addrs[i % addrs.len()], &uploads[i]) {
                         Ok(201) => {
                             acked.lock().unwrap().insert(i);
                         }
@@ -82,15 +111,17 @@ fn sigkill_during_uploads_loses_nothing_and_duplicates_nothing() {
         assert!(Instant::now() < deadline, "uploads too slow");
         std::thread::sleep(Duration::from_millis(5));
     }
-    child.kill().unwrap(); // SIGKILL
-    child.wait().unwrap();
+    servers[0].0.kill().unwrap(); // SIGKILL
+    servers[0].0.wait().unwrap();
     for t in threads {
         t.join().unwrap();
     }
     let acked_before = acked.lock().unwrap().clone();
     assert!(acked_before.len() < N, "the kill must interrupt the stream");
 
-    let (mut child, addr) = start(&data);
+    servers[0] = start(&data, database_url);
+    let addrs: Vec<String> = servers.iter().map(|(_, a)| a.clone()).collect();
+    let addr = addrs[0].clone();
     // Every stored row is complete: its images and masks are served.
     let stored = all_interactions(&addr);
     assert!(
@@ -135,13 +166,30 @@ fn sigkill_during_uploads_loses_nothing_and_duplicates_nothing() {
     }
     assert!(n_blobs > 0);
 
-    // Re-send everything: acknowledged ones answer 200, the rest complete the set.
+    // Re-send everything, each upload to every replica at the same moment: acknowledged
+    // ones answer 200 everywhere; of the rest, at most one replica creates (201).
     for (i, u) in uploads.iter().enumerate() {
-        let st = upload(&addr, u).unwrap();
+        let statuses: Vec<u16> = std::thread::scope(|sc| {
+            let sends: Vec<_> = addrs
+                .iter()
+                .map(|a| sc.spawn(move || upload(a, u).unwrap()))
+                .collect();
+            sends.into_iter().map(|h| h.join().unwrap()).collect()
+        });
         if acked_before.contains(&i) {
-            assert_eq!(st, 200, "acknowledged upload {i} re-sent");
+            assert!(
+                statuses.iter().all(|&st| st == 200),
+                "acknowledged upload {i} re-sent: {statuses:?}"
+            );
         } else {
-            assert!(st == 200 || st == 201, "upload {i}: {st}");
+            assert!(
+                statuses.iter().all(|&st| st == 200 || st == 201),
+                "upload {i}: {statuses:?}"
+            );
+            assert!(
+                statuses.iter().filter(|&&st| st == 201).count() <= 1,
+                "upload {i} created twice: {statuses:?}"
+            );
         }
     }
     let stored = all_interactions(&addr);
@@ -155,6 +203,15 @@ fn sigkill_during_uploads_loses_nothing_and_duplicates_nothing() {
         .map(|u| u.meta.idempotency_key.clone())
         .collect();
     assert_eq!(keys, want);
-    child.kill().unwrap();
-    child.wait().unwrap();
+    for other in &addrs[1..] {
+        assert_eq!(
+            all_interactions(other).len(),
+            N,
+            "replica {other} sees every row"
+        );
+    }
+    for (mut child, _) in servers {
+        child.kill().unwrap();
+        child.wait().unwrap();
+    }
 }

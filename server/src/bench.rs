@@ -2,7 +2,8 @@
 //! committed), and labeling time per camera. Prints a table; asserts nothing.
 //!
 //! Without `--url` the bench starts the server in-process on 127.0.0.1:0 with a temporary
-//! data directory. Uploads are synthetic ([`crate::synth`]) scenes; each upload gets unique
+//! data directory, once per `--database-url` (the embedded SQLite default, PostgreSQL, or
+//! both one after the other, side by side in one table). Uploads are synthetic ([`crate::synth`]) scenes; each upload gets unique
 //! bytes (a PNG text chunk) so every image is hashed, decoded, labelled and written anew.
 
 use std::sync::Arc;
@@ -40,6 +41,15 @@ pub struct BenchIngestArgs {
     /// Bearer token for `--url`.
     #[arg(long, env = "COMMONFATE_TOKEN", hide_env_values = true)]
     pub token: Option<String>,
+    /// Database of the in-process server: `sqlite` (the embedded default, in a temporary
+    /// directory) or a `postgres://…` URL (use a scratch database: the bench's rows stay).
+    /// Repeat to measure several one after the other, side by side.
+    #[arg(
+        long = "database-url",
+        value_name = "sqlite|URL",
+        conflicts_with = "url"
+    )]
+    pub database_urls: Vec<String>,
 }
 
 /// Runs the bench (starts its own runtime).
@@ -93,20 +103,112 @@ async fn bench(args: BenchIngestArgs) -> anyhow::Result<()> {
     }
     let label_ms = t0.elapsed().as_secs_f64() * 1000.0 / (reps * decoded.len()) as f64;
 
-    let tmp = tempfile_dir()?;
-    let (url, server) = match &args.url {
-        Some(u) => (u.trim_end_matches('/').to_string(), None),
-        None => {
-            let mut cfg = ServerConfig::defaults(tmp.join("data"));
-            cfg.ingest_queue = args.concurrency * 4 + 16;
-            let server = InProcessServer::start(cfg).await?;
-            (server.url.clone(), Some(server))
-        }
+    let bases = Arc::new(bases);
+    let targets: Vec<Option<String>> = match (&args.url, args.database_urls.is_empty()) {
+        (Some(_), _) | (None, true) => vec![None],
+        (None, false) => args
+            .database_urls
+            .iter()
+            .map(|u| (u != "sqlite").then(|| u.clone()))
+            .collect(),
     };
+    let mut columns = Vec::new();
+    for target in &targets {
+        let tmp = tempfile_dir()?;
+        let (url, server, name) = match &args.url {
+            Some(u) => (u.trim_end_matches('/').to_string(), None, u.clone()),
+            None => {
+                let mut cfg = ServerConfig::defaults(tmp.join("data"));
+                cfg.ingest_queue = args.concurrency * 4 + 16;
+                cfg.database_url = target.as_deref().map(crate::config::Secret::new);
+                let server = InProcessServer::start(cfg).await?;
+                let name = match target {
+                    Some(u) => format!("PostgreSQL ({})", crate::store::redact_url(u)),
+                    None => "SQLite (embedded)".to_string(),
+                };
+                (server.url.clone(), Some(server), name)
+            }
+        };
+        println!("uploading {} interactions to {name} ...", args.n);
+        let run = upload_stream(&args, &url, bases.clone()).await;
+        if let Some(server) = server {
+            server.stop().await?;
+        }
+        let _ = std::fs::remove_dir_all(&tmp);
+        columns.push((name, run?));
+    }
+    println!();
+    let header: Vec<&str> = columns.iter().map(|(n, _)| n.as_str()).collect();
+    println!("| metric | {} | target |", header.join(" | "));
+    println!("|---|{}---|", "---|".repeat(columns.len()));
+    let row = |metric: &str, f: &dyn Fn(&Run) -> String, target: &str| {
+        let cells: Vec<String> = columns.iter().map(|(_, r)| f(r)).collect();
+        println!("| {metric} | {} | {target} |", cells.join(" | "));
+    };
+    row(
+        "interactions",
+        &|_| {
+            format!(
+                "{} ({} cameras x 3 PNG {}x{})",
+                args.n, args.cameras, args.width, args.height
+            )
+        },
+        "",
+    );
+    row(
+        "mean body size",
+        &|r| format!("{:.2} MB", r.body_bytes as f64 / args.n as f64 / 1e6),
+        "",
+    );
+    row("client concurrency", &|_| args.concurrency.to_string(), "");
+    row(
+        "ingest rate",
+        &|r| format!("{:.1} interactions/s", args.n as f64 / r.secs),
+        ">= 50/s",
+    );
+    row(
+        "upload latency p50 / p95 / max",
+        &|r| {
+            format!(
+                "{:.1} / {:.1} / {:.1} ms",
+                r.pct(0.5),
+                r.pct(0.95),
+                r.pct(1.0)
+            )
+        },
+        "",
+    );
+    row(
+        "labeling per camera (pick + place), no I/O",
+        &|_| format!("{label_ms:.2} ms"),
+        "<= 2 ms",
+    );
+    Ok(())
+}
+
+/// What one upload stream measured.
+struct Run {
+    /// Per-upload latencies in seconds, sorted.
+    lat: Vec<f64>,
+    body_bytes: usize,
+    secs: f64,
+}
+
+impl Run {
+    fn pct(&self, p: f64) -> f64 {
+        self.lat[((self.lat.len() as f64 - 1.0) * p).round() as usize] * 1000.0
+    }
+}
+
+/// Uploads `args.n` interactions to `url` over `args.concurrency` connections.
+async fn upload_stream(
+    args: &BenchIngestArgs,
+    url: &str,
+    bases: Arc<Vec<SynthInteraction>>,
+) -> anyhow::Result<Run> {
     let client = reqwest::Client::builder()
         .pool_max_idle_per_host(args.concurrency)
         .build()?;
-    let bases = Arc::new(bases);
     let next = Arc::new(std::sync::atomic::AtomicU64::new(0));
     let run_id = std::process::id() as u64 * 1_000_000 + rand::random::<u32>() as u64 % 1_000_000;
     let started = Instant::now();
@@ -117,7 +219,7 @@ async fn bench(args: BenchIngestArgs) -> anyhow::Result<()> {
             client.clone(),
             bases.clone(),
             next.clone(),
-            url.clone(),
+            url.to_string(),
             args.token.clone(),
         );
         let n = args.n;
@@ -174,36 +276,12 @@ async fn bench(args: BenchIngestArgs) -> anyhow::Result<()> {
         body_bytes += b;
     }
     let secs = started.elapsed().as_secs_f64();
-    if let Some(server) = server {
-        server.stop().await?;
-    }
     lat.sort_by(f64::total_cmp);
-    let pct = |p: f64| lat[((lat.len() as f64 - 1.0) * p).round() as usize] * 1000.0;
-    println!();
-    println!("| metric | value | target |");
-    println!("|---|---|---|");
-    println!(
-        "| interactions | {} ({} cameras x 3 PNG {}x{}) | |",
-        args.n, args.cameras, args.width, args.height
-    );
-    println!(
-        "| mean body size | {:.2} MB | |",
-        body_bytes as f64 / args.n as f64 / 1e6
-    );
-    println!("| client concurrency | {} | |", args.concurrency);
-    println!(
-        "| ingest rate | {:.1} interactions/s | >= 50/s |",
-        args.n as f64 / secs
-    );
-    println!(
-        "| upload latency p50 / p95 / max | {:.1} / {:.1} / {:.1} ms | |",
-        pct(0.5),
-        pct(0.95),
-        pct(1.0)
-    );
-    println!("| labeling per camera (pick + place) | {label_ms:.2} ms | <= 2 ms |");
-    let _ = std::fs::remove_dir_all(&tmp);
-    Ok(())
+    Ok(Run {
+        lat,
+        body_bytes,
+        secs,
+    })
 }
 
 fn tempfile_dir() -> anyhow::Result<std::path::PathBuf> {

@@ -27,6 +27,10 @@ pub struct ExportArgs {
     /// Server data directory.
     #[arg(long, env = "COMMONFATE_DATA")]
     pub data: PathBuf,
+    /// The server's database, when it is not `DATA/commonfate.sqlite` (see `serve
+    /// --database-url`).
+    #[arg(long, env = "COMMONFATE_DATABASE_URL", hide_env_values = true)]
+    pub database_url: Option<String>,
     /// Output directory (gets `annotations.json` and `images/`).
     #[arg(long)]
     pub coco: PathBuf,
@@ -68,9 +72,9 @@ pub fn serve(args: ServeArgs) -> anyhow::Result<()> {
 /// Exports the COCO directory.
 pub fn export(args: ExportArgs) -> anyhow::Result<()> {
     runtime()?.block_on(async move {
-        let store = Store::open(&args.data)
+        let store = Store::connect(args.database_url.as_deref(), &args.data)
             .await
-            .with_context(|| format!("opening {}", args.data.display()))?;
+            .with_context(|| format!("opening the store of {}", args.data.display()))?;
         let sel = CocoSelection {
             camera: args.camera,
             kind: args.kind,

@@ -46,9 +46,16 @@ impl std::str::FromStr for Secret {
 /// Everything `commonfate serve` / `commonfate-server` can be told.
 #[derive(Debug, Clone, Args)]
 pub struct ServerConfig {
-    /// Data directory: holds `commonfate.sqlite` and the `blobs/` store (created if missing).
+    /// Data directory: holds `commonfate.sqlite` (unless `--database-url` names another
+    /// database), the `blobs/` store and `models/` (created if missing).
     #[arg(long, env = "COMMONFATE_DATA", default_value = "data")]
     pub data: PathBuf,
+
+    /// Database of the rows: `postgres://user:password@host:5432/db` for PostgreSQL (which
+    /// several servers can share), or `sqlite:///path/file.sqlite`. Unset: the embedded
+    /// SQLite file `DATA/commonfate.sqlite`. Migrations are applied at start-up.
+    #[arg(long, env = "COMMONFATE_DATABASE_URL", hide_env_values = true)]
+    pub database_url: Option<Secret>,
 
     /// Address to listen on (port 0 picks a free port).
     #[arg(long, env = "COMMONFATE_ADDR", default_value = "127.0.0.1:8080")]

@@ -29,9 +29,17 @@ impl Application {
         commonfate_model::loss::MaskLoss::from_name(&config.train_loss).context("--train-loss")?;
         commonfate_model::config::NetConfig::preset(&config.train_preset)
             .context("--train-preset")?;
-        let store = Store::open(&config.data)
+        let database_url = config.database_url.as_ref().map(|u| u.expose());
+        let store = Store::connect(database_url, &config.data)
             .await
-            .with_context(|| format!("opening the store in {}", config.data.display()))?;
+            .with_context(|| match database_url {
+                Some(url) => format!(
+                    "opening the store at {} (blobs in {})",
+                    crate::store::redact_url(url),
+                    config.data.display()
+                ),
+                None => format!("opening the store in {}", config.data.display()),
+            })?;
         let listener = TcpListener::bind(config.addr)
             .await
             .with_context(|| format!("binding {}", config.addr))?;

@@ -18,6 +18,8 @@ pub struct Health {
     pub version: &'static str,
     /// Stored interactions.
     pub interactions: u64,
+    /// The database engine: `sqlite` or `postgres`.
+    pub database: &'static str,
 }
 
 /// Routes of this resource.
@@ -38,5 +40,6 @@ pub async fn healthz(State(state): State<AppState>) -> Result<Json<Health>, ApiE
         status: "ok",
         version: env!("CARGO_PKG_VERSION"),
         interactions: n,
+        database: state.store.backend().name(),
     }))
 }

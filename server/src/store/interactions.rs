@@ -3,9 +3,10 @@
 
 use commonfate_proto::mask::Rle;
 use commonfate_proto::wire::{CameraLabels, InteractionMeta, InteractionRecord, Label};
-use sqlx::{QueryBuilder, Row, Sqlite};
+use sqlx::Row;
+use sqlx::any::AnyRow;
 
-use super::{Store, StoreError};
+use super::{Sql, Store, StoreError};
 use crate::label::{ExampleKind, Outcome, Reason};
 
 /// One label to store (computed by the ingest layer).
@@ -217,7 +218,7 @@ fn json_opt<T: serde::de::DeserializeOwned>(s: Option<String>) -> Result<Option<
         .transpose()
 }
 
-fn label_from_row(r: &sqlx::sqlite::SqliteRow) -> Result<LabelRow, StoreError> {
+fn label_from_row(r: &AnyRow) -> Result<LabelRow, StoreError> {
     Ok(LabelRow {
         id: r.try_get::<i64, _>("id")? as u64,
         interaction_id: r.try_get::<i64, _>("interaction_id")? as u64,
@@ -237,34 +238,64 @@ const LABEL_COLS: &str = "l.id, l.interaction_id, l.camera, l.kind, l.outcome, l
 
 impl Store {
     /// Stores an interaction with its views and labels in one transaction, unless its
-    /// idempotency key is already stored (then nothing is written).
+    /// idempotency key is already stored (then nothing is written). The key's unique
+    /// constraint decides (`ON CONFLICT DO NOTHING`), not a read before the write, so two
+    /// uploads of one key at once, to one server or to two on the same database, store it
+    /// once.
     #[tracing::instrument(skip_all, fields(key = %new.meta.idempotency_key))]
     pub async fn insert_interaction(&self, new: &NewInteraction) -> Result<Inserted, StoreError> {
-        let _guard = self.write_lock.lock().await;
-        if let Some((id, sha)) = self.find_key(&new.meta.idempotency_key).await? {
-            return Ok(if sha == new.content_sha256 {
-                Inserted::Existing(id)
-            } else {
-                Inserted::Conflict(id)
-            });
+        let _guard = self.write_guard().await;
+        // The common retry case answers without taking a write lock.
+        if let Some(existing) = self.existing_key(new).await? {
+            return Ok(existing);
         }
+        match self.try_insert(new).await? {
+            Some(id) => Ok(Inserted::Created(id)),
+            // Another writer committed the key between the check and the insert.
+            None => self.existing_key(new).await?.ok_or_else(|| {
+                StoreError::Corrupt(format!(
+                    "idempotency key {:?} conflicted but is not stored",
+                    new.meta.idempotency_key
+                ))
+            }),
+        }
+    }
+
+    async fn existing_key(&self, new: &NewInteraction) -> Result<Option<Inserted>, StoreError> {
+        Ok(self
+            .find_key(&new.meta.idempotency_key)
+            .await?
+            .map(|(id, sha)| {
+                if sha == new.content_sha256 {
+                    Inserted::Existing(id)
+                } else {
+                    Inserted::Conflict(id)
+                }
+            }))
+    }
+
+    /// The insert transaction; `None` when the key's unique constraint turned it away.
+    async fn try_insert(&self, new: &NewInteraction) -> Result<Option<u64>, StoreError> {
         let meta = &new.meta;
         let meta_json =
             serde_json::to_string(meta).expect("InteractionMeta serialises; this is a bug");
         let now = new.received_at_ms as i64;
-        let mut tx = self.pool.begin().await?;
+        let mut tx = self.begin_write().await?;
         sqlx::query(
-            "INSERT INTO robots (id, first_seen_ms, last_seen_ms) VALUES (?1, ?2, ?2) \
-             ON CONFLICT(id) DO UPDATE SET last_seen_ms = max(last_seen_ms, excluded.last_seen_ms)",
+            "INSERT INTO robots (id, first_seen_ms, last_seen_ms) VALUES ($1, $2, $2) \
+             ON CONFLICT (id) DO UPDATE SET last_seen_ms = CASE \
+             WHEN robots.last_seen_ms > excluded.last_seen_ms THEN robots.last_seen_ms \
+             ELSE excluded.last_seen_ms END",
         )
         .bind(&meta.robot_id)
         .bind(now)
         .execute(&mut *tx)
         .await?;
-        let id: i64 = sqlx::query_scalar(
+        let id: Option<i64> = sqlx::query_scalar(
             "INSERT INTO interactions (idempotency_key, content_sha256, robot_id, model_version, \
              background, started_at_ms, finished_at_ms, received_at_ms, meta_json, num_cameras) \
-             VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?) RETURNING id",
+             VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10) \
+             ON CONFLICT (idempotency_key) DO NOTHING RETURNING id",
         )
         .bind(&meta.idempotency_key)
         .bind(&new.content_sha256)
@@ -276,13 +307,17 @@ impl Store {
         .bind(now)
         .bind(&meta_json)
         .bind(new.views.len() as i64)
-        .fetch_one(&mut *tx)
+        .fetch_optional(&mut *tx)
         .await?;
+        let Some(id) = id else {
+            tx.rollback().await?;
+            return Ok(None);
+        };
         for v in &new.views {
             sqlx::query(
                 "INSERT INTO views (interaction_id, camera, width, height, before_sha256, \
                  lifted_sha256, after_sha256, media_type, pick_x, pick_y, place_x, place_y) \
-                 VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                 VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11, $12)",
             )
             .bind(id)
             .bind(i64::from(v.camera))
@@ -302,7 +337,7 @@ impl Store {
                 sqlx::query(
                     "INSERT INTO labels (interaction_id, camera, kind, outcome, reason, area, \
                      bbox_json, rle_json, mask_sha256, threshold, noise_sigma, labeler) \
-                     VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                     VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11, $12)",
                 )
                 .bind(id)
                 .bind(i64::from(v.camera))
@@ -328,13 +363,13 @@ impl Store {
             }
         }
         tx.commit().await?;
-        Ok(Inserted::Created(id as u64))
+        Ok(Some(id as u64))
     }
 
     /// The id and content hash stored under an idempotency key.
     pub async fn find_key(&self, key: &str) -> Result<Option<(u64, String)>, StoreError> {
         let row =
-            sqlx::query("SELECT id, content_sha256 FROM interactions WHERE idempotency_key = ?")
+            sqlx::query("SELECT id, content_sha256 FROM interactions WHERE idempotency_key = $1")
                 .bind(key)
                 .fetch_optional(&self.pool)
                 .await?;
@@ -348,7 +383,7 @@ impl Store {
     #[tracing::instrument(skip(self))]
     pub async fn get_interaction(&self, id: u64) -> Result<Option<InteractionRecord>, StoreError> {
         let row =
-            sqlx::query("SELECT id, received_at_ms, meta_json FROM interactions WHERE id = ?")
+            sqlx::query("SELECT id, received_at_ms, meta_json FROM interactions WHERE id = $1")
                 .bind(id as i64)
                 .fetch_optional(&self.pool)
                 .await?;
@@ -359,7 +394,7 @@ impl Store {
 
     async fn records_from_rows(
         &self,
-        rows: Vec<sqlx::sqlite::SqliteRow>,
+        rows: Vec<AnyRow>,
     ) -> Result<Vec<InteractionRecord>, StoreError> {
         if rows.is_empty() {
             return Ok(Vec::new());
@@ -375,15 +410,17 @@ impl Store {
                 labels: Vec::new(),
             });
         }
-        let mut qb: QueryBuilder<Sqlite> = QueryBuilder::new(format!(
+        let mut qb = Sql::new(format!(
             "SELECT {LABEL_COLS} FROM labels l WHERE l.interaction_id IN ("
         ));
-        let mut sep = qb.separated(", ");
-        for rec in &records {
-            sep.push_bind(rec.id as i64);
+        for (i, rec) in records.iter().enumerate() {
+            if i > 0 {
+                qb.push(", ");
+            }
+            qb.bind(rec.id as i64);
         }
         qb.push(") ORDER BY l.interaction_id, l.camera, l.kind");
-        let label_rows = qb.build().fetch_all(&self.pool).await?;
+        let label_rows = qb.query().fetch_all(&self.pool).await?;
         for lr in &label_rows {
             let l = label_from_row(lr)?;
             let rec = records
@@ -427,32 +464,31 @@ impl Store {
         filter: &InteractionFilter,
         limit: u32,
     ) -> Result<Vec<InteractionRecord>, StoreError> {
-        let mut qb: QueryBuilder<Sqlite> = QueryBuilder::new(
-            "SELECT i.id, i.received_at_ms, i.meta_json FROM interactions i WHERE 1=1",
-        );
+        let mut qb =
+            Sql::new("SELECT i.id, i.received_at_ms, i.meta_json FROM interactions i WHERE 1=1");
         if let Some(r) = &filter.robot_id {
-            qb.push(" AND i.robot_id = ").push_bind(r.clone());
+            qb.push(" AND i.robot_id = ").bind(r.as_str());
         }
         if let Some(m) = &filter.model_version {
-            qb.push(" AND i.model_version = ").push_bind(m.clone());
+            qb.push(" AND i.model_version = ").bind(m.as_str());
         }
         if let Some(b) = &filter.background {
-            qb.push(" AND i.background = ").push_bind(b.clone());
+            qb.push(" AND i.background = ").bind(b.as_str());
         }
         if let Some(s) = filter.since_ms {
-            qb.push(" AND i.started_at_ms >= ").push_bind(s as i64);
+            qb.push(" AND i.started_at_ms >= ").bind(s as i64);
         }
         if let Some(u) = filter.until_ms {
-            qb.push(" AND i.started_at_ms < ").push_bind(u as i64);
+            qb.push(" AND i.started_at_ms < ").bind(u as i64);
         }
         if let Some(c) = filter.before_id {
-            qb.push(" AND i.id < ").push_bind(c as i64);
+            qb.push(" AND i.id < ").bind(c as i64);
         }
         if let Some(cam) = filter.camera {
             qb.push(
                 " AND EXISTS (SELECT 1 FROM views v WHERE v.interaction_id = i.id AND v.camera = ",
             )
-            .push_bind(i64::from(cam))
+            .bind(i64::from(cam))
             .push(")");
         }
         if let Some(o) = filter.outcome {
@@ -461,16 +497,15 @@ impl Store {
             qb.push(
                 " AND EXISTS (SELECT 1 FROM labels l WHERE l.interaction_id = i.id AND l.camera = ",
             )
-            .push_bind(i64::from(cam))
+            .bind(i64::from(cam))
             .push(" AND l.kind = ")
-            .push_bind(kind.as_str())
+            .bind(kind.as_str())
             .push(" AND l.outcome = ")
-            .push_bind(o.as_str())
+            .bind(o.as_str())
             .push(")");
         }
-        qb.push(" ORDER BY i.id DESC LIMIT ")
-            .push_bind(i64::from(limit));
-        let rows = qb.build().fetch_all(&self.pool).await?;
+        qb.push(" ORDER BY i.id DESC LIMIT ").bind(i64::from(limit));
+        let rows = qb.query().fetch_all(&self.pool).await?;
         self.records_from_rows(rows).await
     }
 
@@ -478,7 +513,7 @@ impl Store {
     pub async fn get_view(&self, id: u64, camera: u32) -> Result<Option<ViewRow>, StoreError> {
         let row = sqlx::query(
             "SELECT camera, width, height, before_sha256, lifted_sha256, after_sha256, media_type, \
-             pick_x, pick_y, place_x, place_y FROM views WHERE interaction_id = ? AND camera = ?",
+             pick_x, pick_y, place_x, place_y FROM views WHERE interaction_id = $1 AND camera = $2",
         )
         .bind(id as i64)
         .bind(i64::from(camera))
@@ -508,7 +543,7 @@ impl Store {
         kind: ExampleKind,
     ) -> Result<Option<LabelRow>, StoreError> {
         let row = sqlx::query(&format!(
-            "SELECT {LABEL_COLS} FROM labels l WHERE l.interaction_id = ? AND l.camera = ? AND l.kind = ?"
+            "SELECT {LABEL_COLS} FROM labels l WHERE l.interaction_id = $1 AND l.camera = $2 AND l.kind = $3"
         ))
         .bind(id as i64)
         .bind(i64::from(camera))
@@ -523,34 +558,37 @@ impl Store {
         &self,
         filter: &ExampleFilter,
     ) -> Result<Vec<ExampleRow>, StoreError> {
-        let mut qb: QueryBuilder<Sqlite> = QueryBuilder::new(format!(
+        let siblings = self
+            .backend
+            .group_concat("p.kind || ' ' || p.outcome || ' ' || p.reason");
+        let mut qb = Sql::new(format!(
             "SELECT {LABEL_COLS}, v.width, v.height, v.media_type, \
              CASE l.kind WHEN 'pick' THEN v.before_sha256 ELSE v.after_sha256 END AS image_sha256, \
              i.background, i.robot_id, \
              CASE WHEN l.kind = 'pick' AND l.outcome = 'negative' THEN i.meta_json END AS negative_meta, \
              CASE WHEN l.kind = 'pick' AND l.outcome = 'negative' THEN \
-               (SELECT group_concat(p.kind || ' ' || p.outcome || ' ' || p.reason, ',') \
+               (SELECT {siblings} \
                 FROM labels p WHERE p.interaction_id = l.interaction_id) END AS siblings \
              FROM labels l JOIN views v ON v.interaction_id = l.interaction_id AND v.camera = l.camera \
              JOIN interactions i ON i.id = l.interaction_id WHERE 1=1"
         ));
         if let Some(o) = filter.outcome {
-            qb.push(" AND l.outcome = ").push_bind(o.as_str());
+            qb.push(" AND l.outcome = ").bind(o.as_str());
         }
         if let Some(c) = filter.camera {
-            qb.push(" AND l.camera = ").push_bind(i64::from(c));
+            qb.push(" AND l.camera = ").bind(i64::from(c));
         }
         if let Some(k) = filter.kind {
-            qb.push(" AND l.kind = ").push_bind(k.as_str());
+            qb.push(" AND l.kind = ").bind(k.as_str());
         }
         if let Some(a) = filter.after_id {
-            qb.push(" AND l.id > ").push_bind(a as i64);
+            qb.push(" AND l.id > ").bind(a as i64);
         }
         qb.push(" ORDER BY l.id");
         if let Some(n) = filter.limit {
-            qb.push(" LIMIT ").push_bind(i64::from(n));
+            qb.push(" LIMIT ").bind(i64::from(n));
         }
-        let rows = qb.build().fetch_all(&self.pool).await?;
+        let rows = qb.query().fetch_all(&self.pool).await?;
         rows.iter()
             .map(|r| -> Result<ExampleRow, StoreError> {
                 let label = label_from_row(r)?;
@@ -586,18 +624,18 @@ impl Store {
     /// Deletes an interaction with its views and labels (blobs stay: they are content
     /// addressed and may be shared). Returns whether it existed.
     pub async fn delete_interaction(&self, id: u64) -> Result<bool, StoreError> {
-        let _guard = self.write_lock.lock().await;
-        let mut tx = self.pool.begin().await?;
+        let _guard = self.write_guard().await;
+        let mut tx = self.begin_write().await?;
         // Explicit order instead of relying on cascades through the composite key.
-        sqlx::query("DELETE FROM labels WHERE interaction_id = ?")
+        sqlx::query("DELETE FROM labels WHERE interaction_id = $1")
             .bind(id as i64)
             .execute(&mut *tx)
             .await?;
-        sqlx::query("DELETE FROM views WHERE interaction_id = ?")
+        sqlx::query("DELETE FROM views WHERE interaction_id = $1")
             .bind(id as i64)
             .execute(&mut *tx)
             .await?;
-        let n = sqlx::query("DELETE FROM interactions WHERE id = ?")
+        let n = sqlx::query("DELETE FROM interactions WHERE id = $1")
             .bind(id as i64)
             .execute(&mut *tx)
             .await?
@@ -616,14 +654,15 @@ impl Store {
 
     /// Labels by outcome: `(positive, negative)`, optionally of one camera.
     pub async fn label_outcomes(&self, camera: Option<u32>) -> Result<(u64, u64), StoreError> {
-        let row = sqlx::query(
-            "SELECT COALESCE(SUM(outcome = 'positive'), 0) AS p, \
-             COALESCE(SUM(outcome = 'negative'), 0) AS n \
-             FROM labels WHERE (?1 IS NULL OR camera = ?1)",
-        )
-        .bind(camera.map(i64::from))
-        .fetch_one(&self.pool)
-        .await?;
+        let mut qb = Sql::new(
+            "SELECT COALESCE(SUM(CASE WHEN outcome = 'positive' THEN 1 ELSE 0 END), 0) AS p, \
+             COALESCE(SUM(CASE WHEN outcome = 'negative' THEN 1 ELSE 0 END), 0) AS n \
+             FROM labels",
+        );
+        if let Some(c) = camera {
+            qb.push(" WHERE camera = ").bind(i64::from(c));
+        }
+        let row = qb.query().fetch_one(&self.pool).await?;
         let p: i64 = row.try_get("p")?;
         let n: i64 = row.try_get("n")?;
         Ok((p as u64, n as u64))
@@ -637,9 +676,9 @@ impl Store {
     ) -> Result<Vec<(Option<String>, u64, u64)>, StoreError> {
         let rows = sqlx::query(
             "SELECT i.model_version AS v, COUNT(*) AS n, \
-             COALESCE(SUM(l.outcome = 'positive'), 0) AS p \
+             COALESCE(SUM(CASE WHEN l.outcome = 'positive' THEN 1 ELSE 0 END), 0) AS p \
              FROM interactions i LEFT JOIN labels l \
-             ON l.interaction_id = i.id AND l.camera = ? AND l.kind = 'pick' \
+             ON l.interaction_id = i.id AND l.camera = $1 AND l.kind = 'pick' \
              GROUP BY i.model_version ORDER BY MIN(i.id)",
         )
         .bind(i64::from(camera))
@@ -680,8 +719,7 @@ impl Store {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::store::BlobStore;
-    use sqlx::SqlitePool;
+    use crate::store::testing::{store_pairs, stores};
     use std::collections::BTreeMap;
 
     fn meta(key: &str, robot: &str, bg: &str, t: u64) -> InteractionMeta {
@@ -741,185 +779,254 @@ mod tests {
 
     use super::super::sha256_hex;
 
-    fn store(pool: SqlitePool) -> (Store, tempfile::TempDir) {
+    #[tokio::test]
+    async fn insert_is_idempotent_and_detects_conflicts() {
         let dir = tempfile::tempdir().unwrap();
-        let blobs = BlobStore::open(dir.path()).unwrap();
-        (Store::from_parts(pool, blobs), dir)
-    }
-
-    #[sqlx::test(migrations = "../migrations")]
-    async fn insert_is_idempotent_and_detects_conflicts(pool: SqlitePool) {
-        let (s, _d) = store(pool);
-        let a = new("k1", "r1", "wood", 1000, true);
-        let Inserted::Created(id) = s.insert_interaction(&a).await.unwrap() else {
-            panic!("first insert must create")
-        };
-        assert_eq!(
-            s.insert_interaction(&a).await.unwrap(),
-            Inserted::Existing(id)
-        );
-        let mut other = a.clone();
-        other.content_sha256 = "different".into();
-        assert_eq!(
-            s.insert_interaction(&other).await.unwrap(),
-            Inserted::Conflict(id)
-        );
-        assert_eq!(s.count_interactions().await.unwrap(), 1);
-        let rec = s.get_interaction(id).await.unwrap().unwrap();
-        assert_eq!(rec.meta, a.meta);
-        assert_eq!(rec.labels.len(), 1);
-        assert!(rec.labels[0].pick.positive && rec.labels[0].place.positive);
-        assert_eq!(rec.labels[0].pick.mask_area, 1200);
-        assert!(s.get_interaction(id + 1).await.unwrap().is_none());
-    }
-
-    #[sqlx::test(migrations = "../migrations")]
-    async fn a_failed_pick_is_one_background_window_at_the_hypothesis(pool: SqlitePool) {
-        let (s, _d) = store(pool);
-        let hyp = commonfate_proto::wire::ChosenHypothesis {
-            id: 3,
-            score: 0.7,
-            bbox: [4.0, 6.0, 12.0, 8.0],
-            centroid: [10.0, 10.0],
-            angle_rad: 0.0,
-            area: 80,
-            camera: Some(0),
-        };
-        // Nothing moved: pick and place negative.
-        let mut failed = new("k-neg", "r1", "wood", 1000, false);
-        failed.meta.hypothesis = Some(hyp.clone());
-        s.insert_interaction(&failed).await.unwrap();
-        // Something moved on the pick but not at the place: no background window.
-        let mut moved = new("k-pos", "r1", "wood", 2000, false);
-        moved.meta.hypothesis = Some(hyp);
-        moved.views[0].labels[0].outcome = Outcome::Positive;
-        s.insert_interaction(&moved).await.unwrap();
-        let rows = s.list_examples(&ExampleFilter::default()).await.unwrap();
-        assert_eq!(rows.len(), 4);
-        let windows: Vec<_> = rows
-            .iter()
-            .filter_map(|r| r.negative_window.map(|w| (r, w)))
-            .collect();
-        assert_eq!(windows.len(), 1, "exactly one background window");
-        let (row, w) = windows[0];
-        assert_eq!(row.label.kind, ExampleKind::Pick);
-        assert_eq!(row.label.outcome, Outcome::Negative);
-        assert_eq!(row.image_sha256, sha256_hex(b"b"), "on the before image");
-        assert_eq!(w.center, [10.0, 10.0]);
-        assert_eq!(w.size, Some(12.0));
-        // The positive of the other interaction is untouched.
-        let pos: Vec<_> = rows
-            .iter()
-            .filter(|r| r.label.outcome == Outcome::Positive)
-            .collect();
-        assert_eq!(pos.len(), 1);
-        assert!(pos[0].negative_window.is_none());
-    }
-
-    #[sqlx::test(migrations = "../migrations")]
-    async fn list_filters_and_paginates(pool: SqlitePool) {
-        let (s, _d) = store(pool);
-        for i in 0..10u64 {
-            let robot = if i % 2 == 0 { "even" } else { "odd" };
-            let bg = if i < 5 { "wood" } else { "cloth" };
-            s.insert_interaction(&new(
-                &format!("k{i}"),
-                robot,
-                bg,
-                1000 + i * 100,
-                i % 3 == 0,
-            ))
-            .await
-            .unwrap();
+        for s in stores(dir.path()).await {
+            let a = new("k1", "r1", "wood", 1000, true);
+            let Inserted::Created(id) = s.insert_interaction(&a).await.unwrap() else {
+                panic!("first insert must create")
+            };
+            assert_eq!(
+                s.insert_interaction(&a).await.unwrap(),
+                Inserted::Existing(id)
+            );
+            let mut other = a.clone();
+            other.content_sha256 = "different".into();
+            assert_eq!(
+                s.insert_interaction(&other).await.unwrap(),
+                Inserted::Conflict(id)
+            );
+            assert_eq!(s.count_interactions().await.unwrap(), 1);
+            let rec = s.get_interaction(id).await.unwrap().unwrap();
+            assert_eq!(rec.meta, a.meta);
+            assert_eq!(rec.labels.len(), 1);
+            assert!(rec.labels[0].pick.positive && rec.labels[0].place.positive);
+            assert_eq!(rec.labels[0].pick.mask_area, 1200);
+            assert!(s.get_interaction(id + 1).await.unwrap().is_none());
         }
-        let all = s
-            .list_interactions(&InteractionFilter::default(), 100)
-            .await
-            .unwrap();
-        assert_eq!(all.len(), 10);
-        assert!(all.windows(2).all(|w| w[0].id > w[1].id), "newest first");
-        let f = InteractionFilter {
-            robot_id: Some("even".into()),
-            ..Default::default()
-        };
-        assert_eq!(s.list_interactions(&f, 100).await.unwrap().len(), 5);
-        let f = InteractionFilter {
-            background: Some("cloth".into()),
-            ..Default::default()
-        };
-        assert_eq!(s.list_interactions(&f, 100).await.unwrap().len(), 5);
-        let f = InteractionFilter {
-            outcome: Some(Outcome::Positive),
-            ..Default::default()
-        };
-        assert_eq!(s.list_interactions(&f, 100).await.unwrap().len(), 4); // 0,3,6,9
-        let f = InteractionFilter {
-            since_ms: Some(1200),
-            until_ms: Some(1500),
-            ..Default::default()
-        };
-        assert_eq!(s.list_interactions(&f, 100).await.unwrap().len(), 3);
-        let f = InteractionFilter {
-            camera: Some(1),
-            ..Default::default()
-        };
-        assert!(s.list_interactions(&f, 100).await.unwrap().is_empty());
-        let f = InteractionFilter {
-            model_version: Some("nope".into()),
-            ..Default::default()
-        };
-        assert!(s.list_interactions(&f, 100).await.unwrap().is_empty());
-        // pagination by cursor visits every row once
-        let mut seen = Vec::new();
-        let mut f = InteractionFilter::default();
-        loop {
-            let page = s.list_interactions(&f, 3).await.unwrap();
-            if page.is_empty() {
-                break;
+    }
+
+    #[tokio::test]
+    async fn a_failed_pick_is_one_background_window_at_the_hypothesis() {
+        let dir = tempfile::tempdir().unwrap();
+        for s in stores(dir.path()).await {
+            let hyp = commonfate_proto::wire::ChosenHypothesis {
+                id: 3,
+                score: 0.7,
+                bbox: [4.0, 6.0, 12.0, 8.0],
+                centroid: [10.0, 10.0],
+                angle_rad: 0.0,
+                area: 80,
+                camera: Some(0),
+            };
+            // Nothing moved: pick and place negative.
+            let mut failed = new("k-neg", "r1", "wood", 1000, false);
+            failed.meta.hypothesis = Some(hyp.clone());
+            s.insert_interaction(&failed).await.unwrap();
+            // Something moved on the pick but not at the place: no background window.
+            let mut moved = new("k-pos", "r1", "wood", 2000, false);
+            moved.meta.hypothesis = Some(hyp);
+            moved.views[0].labels[0].outcome = Outcome::Positive;
+            s.insert_interaction(&moved).await.unwrap();
+            let rows = s.list_examples(&ExampleFilter::default()).await.unwrap();
+            assert_eq!(rows.len(), 4);
+            let windows: Vec<_> = rows
+                .iter()
+                .filter_map(|r| r.negative_window.map(|w| (r, w)))
+                .collect();
+            assert_eq!(windows.len(), 1, "exactly one background window");
+            let (row, w) = windows[0];
+            assert_eq!(row.label.kind, ExampleKind::Pick);
+            assert_eq!(row.label.outcome, Outcome::Negative);
+            assert_eq!(row.image_sha256, sha256_hex(b"b"), "on the before image");
+            assert_eq!(w.center, [10.0, 10.0]);
+            assert_eq!(w.size, Some(12.0));
+            // The positive of the other interaction is untouched.
+            let pos: Vec<_> = rows
+                .iter()
+                .filter(|r| r.label.outcome == Outcome::Positive)
+                .collect();
+            assert_eq!(pos.len(), 1);
+            assert!(pos[0].negative_window.is_none());
+        }
+    }
+
+    #[tokio::test]
+    async fn list_filters_and_paginates() {
+        let dir = tempfile::tempdir().unwrap();
+        for s in stores(dir.path()).await {
+            for i in 0..10u64 {
+                let robot = if i % 2 == 0 { "even" } else { "odd" };
+                let bg = if i < 5 { "wood" } else { "cloth" };
+                s.insert_interaction(&new(
+                    &format!("k{i}"),
+                    robot,
+                    bg,
+                    1000 + i * 100,
+                    i % 3 == 0,
+                ))
+                .await
+                .unwrap();
             }
-            f.before_id = Some(page.last().unwrap().id);
-            seen.extend(page.into_iter().map(|r| r.id));
-        }
-        assert_eq!(seen, all.iter().map(|r| r.id).collect::<Vec<_>>());
-    }
-
-    #[sqlx::test(migrations = "../migrations")]
-    async fn examples_and_blob_references(pool: SqlitePool) {
-        let (s, _d) = store(pool);
-        s.insert_interaction(&new("a", "r", "wood", 1, true))
-            .await
-            .unwrap();
-        s.insert_interaction(&new("b", "r", "wood", 2, false))
-            .await
-            .unwrap();
-        let pos = s
-            .list_examples(&ExampleFilter {
+            let all = s
+                .list_interactions(&InteractionFilter::default(), 100)
+                .await
+                .unwrap();
+            assert_eq!(all.len(), 10);
+            assert!(all.windows(2).all(|w| w[0].id > w[1].id), "newest first");
+            let f = InteractionFilter {
+                robot_id: Some("even".into()),
+                ..Default::default()
+            };
+            assert_eq!(s.list_interactions(&f, 100).await.unwrap().len(), 5);
+            let f = InteractionFilter {
+                background: Some("cloth".into()),
+                ..Default::default()
+            };
+            assert_eq!(s.list_interactions(&f, 100).await.unwrap().len(), 5);
+            let f = InteractionFilter {
                 outcome: Some(Outcome::Positive),
                 ..Default::default()
-            })
-            .await
-            .unwrap();
-        assert_eq!(pos.len(), 2);
-        assert_eq!(
-            pos[0].image_sha256,
-            sha256_hex(b"b"),
-            "pick mask is on before"
-        );
-        assert_eq!(
-            pos[1].image_sha256,
-            sha256_hex(b"a"),
-            "place mask is on after"
-        );
-        let refs = s.referenced_blobs().await.unwrap();
-        assert_eq!(refs.len(), 5); // 3 images shared + 2 masks
-        assert_eq!(s.idempotency_keys().await.unwrap(), vec!["a", "b"]);
-        let l = s
-            .get_label(1, 0, ExampleKind::Place)
-            .await
-            .unwrap()
-            .unwrap();
-        assert_eq!(l.kind, ExampleKind::Place);
-        assert!(s.get_view(1, 0).await.unwrap().is_some());
-        assert!(s.get_view(1, 3).await.unwrap().is_none());
+            };
+            assert_eq!(s.list_interactions(&f, 100).await.unwrap().len(), 4); // 0,3,6,9
+            let f = InteractionFilter {
+                since_ms: Some(1200),
+                until_ms: Some(1500),
+                ..Default::default()
+            };
+            assert_eq!(s.list_interactions(&f, 100).await.unwrap().len(), 3);
+            let f = InteractionFilter {
+                camera: Some(1),
+                ..Default::default()
+            };
+            assert!(s.list_interactions(&f, 100).await.unwrap().is_empty());
+            let f = InteractionFilter {
+                model_version: Some("nope".into()),
+                ..Default::default()
+            };
+            assert!(s.list_interactions(&f, 100).await.unwrap().is_empty());
+            // pagination by cursor visits every row once
+            let mut seen = Vec::new();
+            let mut f = InteractionFilter::default();
+            loop {
+                let page = s.list_interactions(&f, 3).await.unwrap();
+                if page.is_empty() {
+                    break;
+                }
+                f.before_id = Some(page.last().unwrap().id);
+                seen.extend(page.into_iter().map(|r| r.id));
+            }
+            assert_eq!(seen, all.iter().map(|r| r.id).collect::<Vec<_>>());
+        }
+    }
+
+    #[tokio::test]
+    async fn examples_and_blob_references() {
+        let dir = tempfile::tempdir().unwrap();
+        for s in stores(dir.path()).await {
+            s.insert_interaction(&new("a", "r", "wood", 1, true))
+                .await
+                .unwrap();
+            s.insert_interaction(&new("b", "r", "wood", 2, false))
+                .await
+                .unwrap();
+            let pos = s
+                .list_examples(&ExampleFilter {
+                    outcome: Some(Outcome::Positive),
+                    ..Default::default()
+                })
+                .await
+                .unwrap();
+            assert_eq!(pos.len(), 2);
+            assert_eq!(
+                pos[0].image_sha256,
+                sha256_hex(b"b"),
+                "pick mask is on before"
+            );
+            assert_eq!(
+                pos[1].image_sha256,
+                sha256_hex(b"a"),
+                "place mask is on after"
+            );
+            let refs = s.referenced_blobs().await.unwrap();
+            assert_eq!(refs.len(), 5); // 3 images shared + 2 masks
+            assert_eq!(s.idempotency_keys().await.unwrap(), vec!["a", "b"]);
+            let l = s
+                .get_label(1, 0, ExampleKind::Place)
+                .await
+                .unwrap()
+                .unwrap();
+            assert_eq!(l.kind, ExampleKind::Place);
+            assert!(s.get_view(1, 0).await.unwrap().is_some());
+            assert!(s.get_view(1, 3).await.unwrap().is_none());
+        }
+    }
+
+    #[tokio::test]
+    async fn one_key_sent_to_two_servers_at_once_is_stored_once() {
+        let dir = tempfile::tempdir().unwrap();
+        for (a, b) in store_pairs(dir.path()).await {
+            let item = new("same-key", "r1", "wood", 1000, true);
+            let tasks: Vec<_> = (0..8)
+                .map(|i| {
+                    let s = if i % 2 == 0 { a.clone() } else { b.clone() };
+                    let item = item.clone();
+                    tokio::spawn(async move { s.insert_interaction(&item).await })
+                })
+                .collect();
+            let mut created = Vec::new();
+            let mut existing = Vec::new();
+            for t in tasks {
+                match t.await.unwrap().unwrap() {
+                    Inserted::Created(id) => created.push(id),
+                    Inserted::Existing(id) => existing.push(id),
+                    Inserted::Conflict(id) => panic!("same content reported as conflict ({id})"),
+                }
+            }
+            assert_eq!(created.len(), 1, "{:?}: created {created:?}", a.backend());
+            assert_eq!(existing.len(), 7);
+            assert!(existing.iter().all(|&id| id == created[0]));
+            assert_eq!(a.count_interactions().await.unwrap(), 1);
+            assert_eq!(b.count_interactions().await.unwrap(), 1);
+            let (p, n) = b.label_outcomes(None).await.unwrap();
+            assert_eq!((p, n), (2, 0), "the labels of one interaction, once");
+        }
+    }
+
+    #[tokio::test]
+    async fn counts_by_outcome_camera_and_version() {
+        let dir = tempfile::tempdir().unwrap();
+        for s in stores(dir.path()).await {
+            for i in 0..5u64 {
+                let mut item = new(&format!("k{i}"), "r", "wood", 100 + i, i < 2);
+                if i == 4 {
+                    item.meta.model_version = None;
+                }
+                s.insert_interaction(&item).await.unwrap();
+            }
+            assert_eq!(s.label_outcomes(None).await.unwrap(), (4, 6));
+            assert_eq!(s.label_outcomes(Some(0)).await.unwrap(), (4, 6));
+            assert_eq!(s.label_outcomes(Some(1)).await.unwrap(), (0, 0));
+            let by_version = s.pick_success_by_version(0).await.unwrap();
+            assert_eq!(
+                by_version,
+                vec![(Some("m1".to_string()), 4, 2), (None, 1, 0)],
+                "{:?}",
+                s.backend()
+            );
+            // The robot's last_seen only moves forward.
+            let late = new("late", "r", "wood", 5000, true);
+            s.insert_interaction(&late).await.unwrap();
+            assert!(s.delete_interaction(1).await.unwrap());
+            assert!(!s.delete_interaction(1).await.unwrap());
+            assert_eq!(s.count_interactions().await.unwrap(), 5);
+            assert!(
+                s.get_label(1, 0, ExampleKind::Pick)
+                    .await
+                    .unwrap()
+                    .is_none()
+            );
+        }
     }
 }

@@ -6,7 +6,7 @@
 
 use serde::Serialize;
 use sqlx::Row;
-use sqlx::sqlite::SqliteRow;
+use sqlx::any::AnyRow;
 use utoipa::ToSchema;
 
 use super::{Store, StoreError};
@@ -200,12 +200,12 @@ fn now_ms() -> i64 {
         .unwrap_or(0)
 }
 
-fn json_col(row: &SqliteRow, col: &str) -> Result<serde_json::Value, StoreError> {
+fn json_col(row: &AnyRow, col: &str) -> Result<serde_json::Value, StoreError> {
     let text: String = row.try_get(col)?;
     serde_json::from_str(&text).map_err(|e| StoreError::Corrupt(format!("{col}: {e}")))
 }
 
-fn opt_json_col(row: &SqliteRow, col: &str) -> Result<Option<serde_json::Value>, StoreError> {
+fn opt_json_col(row: &AnyRow, col: &str) -> Result<Option<serde_json::Value>, StoreError> {
     let text: Option<String> = row.try_get(col)?;
     text.map(|t| serde_json::from_str(&t).map_err(|e| StoreError::Corrupt(format!("{col}: {e}"))))
         .transpose()
@@ -213,9 +213,9 @@ fn opt_json_col(row: &SqliteRow, col: &str) -> Result<Option<serde_json::Value>,
 
 const VERSION_COLUMNS: &str = "m.id, m.source, m.parent_id, m.created_at_ms, m.dir, m.config_json, \
      m.interactions_seen, m.data_json, m.metrics_json, m.onnx_sha256, \
-     (a.version_id IS NOT NULL) AS active";
+     CASE WHEN a.version_id IS NULL THEN 0 ELSE 1 END AS active";
 
-fn version_from_row(row: &SqliteRow) -> Result<ModelVersion, StoreError> {
+fn version_from_row(row: &AnyRow) -> Result<ModelVersion, StoreError> {
     let id: i64 = row.try_get("id")?;
     let parent: Option<i64> = row.try_get("parent_id")?;
     let source: String = row.try_get("source")?;
@@ -231,14 +231,14 @@ fn version_from_row(row: &SqliteRow) -> Result<ModelVersion, StoreError> {
         data: opt_json_col(row, "data_json")?,
         metrics: json_col(row, "metrics_json")?,
         onnx_sha256: row.try_get("onnx_sha256")?,
-        active: row.try_get::<bool, _>("active")?,
+        active: row.try_get::<i64, _>("active")? != 0,
     })
 }
 
 const RUN_COLUMNS: &str = "id, state, started_at_ms, finished_at_ms, parent_id, result_id, \
      upto_interaction, examples, positives, steps, loss, metrics_json, message";
 
-fn run_from_row(row: &SqliteRow) -> Result<TrainingRun, StoreError> {
+fn run_from_row(row: &AnyRow) -> Result<TrainingRun, StoreError> {
     let state: String = row.try_get("state")?;
     let parent: Option<i64> = row.try_get("parent_id")?;
     let result: Option<i64> = row.try_get("result_id")?;
@@ -262,11 +262,11 @@ fn run_from_row(row: &SqliteRow) -> Result<TrainingRun, StoreError> {
 impl Store {
     /// Registers a model version (its files must already be in place); returns its id.
     pub async fn insert_model_version(&self, v: &NewModelVersion) -> Result<i64, StoreError> {
-        let _guard = self.write_lock.lock().await;
+        let _guard = self.write_guard().await;
         let id: i64 = sqlx::query_scalar(
             "INSERT INTO model_versions (source, parent_id, created_at_ms, dir, config_json, \
              interactions_seen, data_json, metrics_json, onnx_sha256) \
-             VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?) RETURNING id",
+             VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9) RETURNING id",
         )
         .bind(v.source.as_str())
         .bind(v.parent_id)
@@ -297,7 +297,7 @@ impl Store {
     pub async fn get_model_version(&self, id: i64) -> Result<Option<ModelVersion>, StoreError> {
         let row = sqlx::query(&format!(
             "SELECT {VERSION_COLUMNS} FROM model_versions m \
-             LEFT JOIN active_model a ON a.version_id = m.id WHERE m.id = ?"
+             LEFT JOIN active_model a ON a.version_id = m.id WHERE m.id = $1"
         ))
         .bind(id)
         .fetch_optional(&self.pool)
@@ -318,9 +318,9 @@ impl Store {
 
     /// Marks `id` as the active version.
     pub async fn set_active_model(&self, id: i64) -> Result<(), StoreError> {
-        let _guard = self.write_lock.lock().await;
+        let _guard = self.write_guard().await;
         sqlx::query(
-            "INSERT INTO active_model (singleton, version_id, activated_at_ms) VALUES (1, ?, ?) \
+            "INSERT INTO active_model (singleton, version_id, activated_at_ms) VALUES (1, $1, $2) \
              ON CONFLICT (singleton) DO UPDATE SET version_id = excluded.version_id, \
              activated_at_ms = excluded.activated_at_ms",
         )
@@ -337,12 +337,20 @@ impl Store {
         id: i64,
         patch: &serde_json::Value,
     ) -> Result<(), StoreError> {
-        let _guard = self.write_lock.lock().await;
-        let text: Option<String> =
-            sqlx::query_scalar("SELECT metrics_json FROM model_versions WHERE id = ?")
-                .bind(id)
-                .fetch_optional(&self.pool)
-                .await?;
+        let _guard = self.write_guard().await;
+        // Read, merge and write in one transaction; on PostgreSQL the row stays locked
+        // until the write, so two servers merging at once do not lose a key.
+        let lock = match self.backend {
+            super::Backend::Postgres => " FOR UPDATE",
+            super::Backend::Sqlite => "",
+        };
+        let mut tx = self.begin_write().await?;
+        let text: Option<String> = sqlx::query_scalar(&format!(
+            "SELECT metrics_json FROM model_versions WHERE id = $1{lock}"
+        ))
+        .bind(id)
+        .fetch_optional(&mut *tx)
+        .await?;
         let Some(text) = text else {
             return Err(StoreError::Corrupt(format!("no model version {id}")));
         };
@@ -353,20 +361,21 @@ impl Store {
                 m.insert(k.clone(), v.clone());
             }
         }
-        sqlx::query("UPDATE model_versions SET metrics_json = ? WHERE id = ?")
+        sqlx::query("UPDATE model_versions SET metrics_json = $1 WHERE id = $2")
             .bind(metrics.to_string())
             .bind(id)
-            .execute(&self.pool)
+            .execute(&mut *tx)
             .await?;
+        tx.commit().await?;
         Ok(())
     }
 
     /// Records the start of a training run; returns its id.
     pub async fn start_training_run(&self, r: &NewTrainingRun) -> Result<i64, StoreError> {
-        let _guard = self.write_lock.lock().await;
+        let _guard = self.write_guard().await;
         let id: i64 = sqlx::query_scalar(
             "INSERT INTO training_runs (state, started_at_ms, parent_id, upto_interaction, \
-             examples, positives, steps, loss) VALUES ('running', ?, ?, ?, ?, ?, ?, ?) RETURNING id",
+             examples, positives, steps, loss) VALUES ('running', $1, $2, $3, $4, $5, $6, $7) RETURNING id",
         )
         .bind(now_ms())
         .bind(r.parent_id)
@@ -389,10 +398,10 @@ impl Store {
         metrics: &serde_json::Value,
         message: Option<&str>,
     ) -> Result<(), StoreError> {
-        let _guard = self.write_lock.lock().await;
+        let _guard = self.write_guard().await;
         sqlx::query(
-            "UPDATE training_runs SET state = ?, finished_at_ms = ?, result_id = ?, \
-             metrics_json = ?, message = ? WHERE id = ?",
+            "UPDATE training_runs SET state = $1, finished_at_ms = $2, result_id = $3, \
+             metrics_json = $4, message = $5 WHERE id = $6",
         )
         .bind(state.as_str())
         .bind(now_ms())
@@ -407,9 +416,9 @@ impl Store {
 
     /// Marks runs left `running` by a previous process as failed (called at start-up).
     pub async fn fail_interrupted_runs(&self) -> Result<u64, StoreError> {
-        let _guard = self.write_lock.lock().await;
+        let _guard = self.write_guard().await;
         let done = sqlx::query(
-            "UPDATE training_runs SET state = 'failed', finished_at_ms = ?, \
+            "UPDATE training_runs SET state = 'failed', finished_at_ms = $1, \
              message = 'interrupted: the server stopped during the run' WHERE state = 'running'",
         )
         .bind(now_ms())
@@ -421,7 +430,7 @@ impl Store {
     /// Training runs, newest first.
     pub async fn list_training_runs(&self, limit: i64) -> Result<Vec<TrainingRun>, StoreError> {
         let rows = sqlx::query(&format!(
-            "SELECT {RUN_COLUMNS} FROM training_runs ORDER BY id DESC LIMIT ?"
+            "SELECT {RUN_COLUMNS} FROM training_runs ORDER BY id DESC LIMIT $1"
         ))
         .bind(limit)
         .fetch_all(&self.pool)
@@ -443,7 +452,7 @@ impl Store {
     /// Interactions with at least one label and an id up to `upto`.
     pub async fn labelled_interactions_upto(&self, upto: i64) -> Result<i64, StoreError> {
         let n: i64 = sqlx::query_scalar(
-            "SELECT COUNT(DISTINCT interaction_id) FROM labels WHERE interaction_id <= ?",
+            "SELECT COUNT(DISTINCT interaction_id) FROM labels WHERE interaction_id <= $1",
         )
         .bind(upto)
         .fetch_one(&self.pool)
@@ -455,7 +464,7 @@ impl Store {
     pub async fn labelled_interactions_after(&self, after: i64) -> Result<(i64, i64), StoreError> {
         let row = sqlx::query(
             "SELECT COUNT(DISTINCT interaction_id) AS n, MAX(interaction_id) AS upto \
-             FROM labels WHERE interaction_id > ?",
+             FROM labels WHERE interaction_id > $1",
         )
         .bind(after)
         .fetch_one(&self.pool)
@@ -463,5 +472,125 @@ impl Store {
         let n: i64 = row.try_get("n")?;
         let upto: Option<i64> = row.try_get("upto")?;
         Ok((n, upto.unwrap_or(after)))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::store::testing::{store_pairs, stores};
+
+    fn version(dir: &str, parent: Option<i64>) -> NewModelVersion {
+        NewModelVersion {
+            source: ModelSource::Training,
+            parent_id: parent,
+            dir: dir.into(),
+            config: serde_json::json!({"preset": "tiny"}),
+            interactions_seen: Some(7),
+            data: Some(serde_json::json!({"examples": 3})),
+            metrics: serde_json::json!({"val_ap": 0.25}),
+            onnx_sha256: format!("sha-{dir}"),
+        }
+    }
+
+    #[tokio::test]
+    async fn versions_activation_metrics_and_runs() {
+        let dir = tempfile::tempdir().unwrap();
+        for s in stores(dir.path()).await {
+            assert!(s.active_model_version().await.unwrap().is_none());
+            let v1 = s.insert_model_version(&version("d1", None)).await.unwrap();
+            let v2 = s
+                .insert_model_version(&version("d2", Some(v1)))
+                .await
+                .unwrap();
+            assert!(v2 > v1);
+            assert!(
+                s.insert_model_version(&version("d1", None)).await.is_err(),
+                "dir is unique"
+            );
+            s.set_active_model(v1).await.unwrap();
+            s.set_active_model(v2).await.unwrap();
+            let active = s.active_model_version().await.unwrap().unwrap();
+            assert_eq!((active.id, active.active), (v2, true));
+            assert_eq!(active.parent, Some(version_name(v1)));
+            let all = s.list_model_versions().await.unwrap();
+            assert_eq!(
+                all.iter().map(|v| (v.id, v.active)).collect::<Vec<_>>(),
+                vec![(v2, true), (v1, false)],
+                "{:?}",
+                s.backend()
+            );
+            s.merge_model_metrics(v2, &serde_json::json!({"test_ap": 0.5}))
+                .await
+                .unwrap();
+            let got = s.get_model_version(v2).await.unwrap().unwrap();
+            assert_eq!(
+                got.metrics,
+                serde_json::json!({"val_ap": 0.25, "test_ap": 0.5})
+            );
+            assert!(
+                s.merge_model_metrics(999, &serde_json::json!({}))
+                    .await
+                    .is_err()
+            );
+
+            let run = NewTrainingRun {
+                parent_id: Some(v1),
+                upto_interaction: 40,
+                examples: 80,
+                positives: 30,
+                steps: 100,
+                loss: "rsl".into(),
+            };
+            let r1 = s.start_training_run(&run).await.unwrap();
+            s.finish_training_run(
+                r1,
+                RunState::Succeeded,
+                Some(v2),
+                &serde_json::json!({"s": 1}),
+                None,
+            )
+            .await
+            .unwrap();
+            let r2 = s
+                .start_training_run(&NewTrainingRun {
+                    upto_interaction: 90,
+                    ..run.clone()
+                })
+                .await
+                .unwrap();
+            assert_eq!(s.last_trained_upto().await.unwrap(), 90);
+            assert_eq!(s.fail_interrupted_runs().await.unwrap(), 1);
+            assert_eq!(s.last_trained_upto().await.unwrap(), 40);
+            let runs = s.list_training_runs(10).await.unwrap();
+            assert_eq!(runs.len(), 2);
+            assert_eq!((runs[0].id, runs[0].state), (r2, RunState::Failed));
+            assert_eq!(runs[1].result, Some(version_name(v2)));
+            assert_eq!(runs[1].metrics, serde_json::json!({"s": 1}));
+            assert_eq!(s.labelled_interactions_upto(100).await.unwrap(), 0);
+            assert_eq!(s.labelled_interactions_after(0).await.unwrap(), (0, 0));
+        }
+    }
+
+    #[tokio::test]
+    async fn metrics_merged_from_two_servers_at_once_keep_every_key() {
+        let dir = tempfile::tempdir().unwrap();
+        for (a, b) in store_pairs(dir.path()).await {
+            let id = a.insert_model_version(&version("d", None)).await.unwrap();
+            let tasks: Vec<_> = (0..10)
+                .map(|i| {
+                    let s = if i % 2 == 0 { a.clone() } else { b.clone() };
+                    tokio::spawn(async move {
+                        s.merge_model_metrics(id, &serde_json::json!({ format!("k{i}"): i }))
+                            .await
+                    })
+                })
+                .collect();
+            for t in tasks {
+                t.await.unwrap().unwrap();
+            }
+            let m = b.get_model_version(id).await.unwrap().unwrap().metrics;
+            assert_eq!(m.as_object().unwrap().len(), 11, "{:?}: {m}", a.backend());
+        }
     }
 }

@@ -1,0 +1,48 @@
+#!/usr/bin/env bash
+# Starts a throwaway PostgreSQL server on loopback for the store tests and benches, and
+# prints its URL (postgres://commonfate:commonfate@127.0.0.1:PORT/postgres) on stdout.
+# Installs Debian's postgresql package when no server binaries are found.
+#
+#   PGPORT   port to listen on (default 55432)
+#   PGDIR    cluster directory (default: a new temporary directory)
+#   PGFSYNC  on (default) or off; off only for throwaway test servers
+#
+# Stop it with: pg_ctl -D "$PGDIR" stop  (the directory is printed on stderr).
+set -euo pipefail
+port="${PGPORT:-55432}"
+
+bindir=""
+for d in /usr/lib/postgresql/*/bin; do
+  [ -x "$d/pg_ctl" ] && bindir="$d"
+done
+if [ -z "$bindir" ]; then
+  echo "installing Debian's postgresql package" >&2
+  (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq postgresql) >&2
+  for d in /usr/lib/postgresql/*/bin; do
+    [ -x "$d/pg_ctl" ] && bindir="$d"
+  done
+fi
+if [ -z "$bindir" ]; then
+  echo "no PostgreSQL server binaries under /usr/lib/postgresql/*/bin" >&2
+  exit 1
+fi
+
+dir="${PGDIR:-$(mktemp -d /tmp/commonfate-pg.XXXXXX)}"
+mkdir -p "$dir"
+# initdb and postgres refuse to run as root: run them as the postgres user then.
+as_owner=()
+if [ "$(id -u)" = 0 ]; then
+  id postgres >/dev/null 2>&1 || useradd --system --no-create-home postgres
+  chown postgres "$dir"
+  as_owner=(runuser -u postgres --)
+fi
+pwfile="$dir.pw"
+echo commonfate >"$pwfile"
+[ "${#as_owner[@]}" -gt 0 ] && chown postgres "$pwfile"
+"${as_owner[@]}" "$bindir/initdb" -D "$dir/data" -U commonfate --pwfile="$pwfile" \
+  --auth=scram-sha-256 -E UTF8 >/dev/null
+rm -f "$pwfile"
+"${as_owner[@]}" "$bindir/pg_ctl" -D "$dir/data" -l "$dir/log" -w -o \
+  "-h 127.0.0.1 -p $port -k $dir -c fsync=${PGFSYNC:-on} -c max_connections=400" start >/dev/null
+echo "PostgreSQL $("$bindir/postgres" --version | awk '{print $3}') on 127.0.0.1:$port, cluster $dir/data" >&2
+echo "postgres://commonfate:commonfate@127.0.0.1:$port/postgres"
