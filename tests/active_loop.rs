@@ -13,12 +13,13 @@
 
 mod common;
 
+use common::{all_keys, get_json, port_request as request, start_worker, stored, wait_until};
 use std::collections::BTreeMap;
 use std::path::Path;
-use std::process::{Child, Command, Stdio};
+use std::process::{Child, Command};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 /// Starts the server on `port` (0: a port the kernel picks, reported by the server) and
 /// returns it with the port it listens on.
@@ -41,69 +42,6 @@ fn start_server(data: &Path, model: &Path, port: u16) -> (Child, u16) {
     (child, bound)
 }
 
-fn start_worker(port: u16, seed: u64, n: u64, spool: &Path) -> Child {
-    Command::new(env!("CARGO_BIN_EXE_commonfate"))
-        .args(["work", "--server", &format!("http://127.0.0.1:{port}")])
-        .args(["--robot", "sim", "--seed", &seed.to_string()])
-        .args(["--robot-id", &format!("sim-{seed}")])
-        .args([
-            "--interactions",
-            &n.to_string(),
-            "--cameras",
-            "1",
-            "--quiet",
-        ])
-        .args(["--backoff-max", "1"])
-        .arg("--spool")
-        .arg(spool)
-        .env("RUST_LOG", "warn")
-        .env("NO_COLOR", "1")
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .spawn()
-        .expect("spawn commonfate work")
-}
-
-/// One request to the server on `port`; (status, body).
-fn request(
-    port: u16,
-    method: &str,
-    path: &str,
-    ct: Option<&str>,
-    body: &[u8],
-) -> std::io::Result<(u16, Vec<u8>)> {
-    common::request(&format!("127.0.0.1:{port}"), method, path, ct, body)
-}
-
-fn get_json(port: u16, path: &str) -> serde_json::Value {
-    let (st, body) = request(port, "GET", path, None, b"").unwrap();
-    assert_eq!(st, 200, "{path}: {}", String::from_utf8_lossy(&body));
-    serde_json::from_slice(&body).unwrap()
-}
-
-fn stored(port: u16) -> u64 {
-    request(port, "GET", "/healthz", None, b"")
-        .ok()
-        .and_then(|(_, b)| serde_json::from_slice::<serde_json::Value>(&b).ok())
-        .and_then(|v| v["interactions"].as_u64())
-        .unwrap_or(0)
-}
-
-fn wait_until(what: &str, limit: Duration, mut f: impl FnMut() -> bool) {
-    let t = Instant::now();
-    while !f() {
-        assert!(t.elapsed() < limit, "timed out waiting for {what}");
-        std::thread::sleep(Duration::from_millis(200));
-    }
-}
-
-fn all_keys(port: u16) -> Vec<String> {
-    common::all_interactions(&format!("127.0.0.1:{port}"))
-        .iter()
-        .map(|it| it["meta"]["idempotency_key"].as_str().unwrap().to_string())
-        .collect()
-}
-
 #[test]
 fn two_sim_workers_retrain_and_survive_sigkill_of_server_and_worker() {
     let dir = tempfile::tempdir().unwrap();
@@ -124,17 +62,7 @@ fn two_sim_workers_retrain_and_survive_sigkill_of_server_and_worker() {
     // The checker: POST /segment all along; no answer may be a 5xx.
     let stop = Arc::new(AtomicBool::new(false));
     let (ok, down) = (Arc::new(AtomicUsize::new(0)), Arc::new(AtomicUsize::new(0)));
-    let png = {
-        let spec = commonfate_sim::dataset::DatasetSpec {
-            count: 1,
-            ..commonfate_sim::dataset::DatasetSpec::preset(commonfate_sim::dataset::Preset::Test, 1)
-        };
-        let img = commonfate_sim::dataset::sample(&spec, 0).image;
-        let mut buf = Vec::new();
-        img.write_to(&mut std::io::Cursor::new(&mut buf), image::ImageFormat::Png)
-            .unwrap();
-        buf
-    };
+    let png = common::test_scene_png();
     let checker = {
         let (stop, ok, down) = (stop.clone(), ok.clone(), down.clone());
         std::thread::spawn(move || {

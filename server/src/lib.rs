@@ -13,6 +13,7 @@ pub mod http;
 pub mod imageio;
 pub mod ingest;
 pub mod label;
+pub mod leadership;
 pub mod models;
 pub mod scheduler;
 pub mod startup;

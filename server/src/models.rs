@@ -4,6 +4,7 @@
 
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
+use std::time::Duration;
 
 use commonfate_model::proposals::ProposalOptions;
 use commonfate_model::runtime::RuntimeOptions;
@@ -79,6 +80,9 @@ pub struct Registry {
     models_dir: PathBuf,
     runtime: RuntimeOptions,
     options: ProposalOptions,
+    // Held while a version is swapped in and recorded, so a follower never swaps back to
+    // the version the store still marks active in between.
+    activation: Arc<tokio::sync::Mutex<()>>,
 }
 
 /// sha256 over `trunk.onnx` then `mask.onnx` of `dir`.
@@ -113,6 +117,7 @@ impl Registry {
             models_dir: data_dir.join("models"),
             runtime,
             options,
+            activation: Arc::new(tokio::sync::Mutex::new(())),
         }
     }
 
@@ -272,9 +277,56 @@ impl Registry {
 
     /// Swaps an already loaded and registered model in and records it as active.
     pub async fn activate_loaded(&self, id: i64, loaded: LoadedModel) -> Result<(), RegistryError> {
+        let _activating = self.activation.lock().await;
         self.engine.swap(Arc::new(loaded));
         self.store.set_active_model(id).await?;
         Ok(())
+    }
+
+    /// Serves the version the store marks active when it is not the one being served:
+    /// another server on the same database activated it. Versions named in `skip` (ones
+    /// that failed to load before) are left alone. Returns the version swapped in.
+    pub async fn sync_active(&self, skip: Option<&str>) -> Result<Option<String>, RegistryError> {
+        let _activating = self.activation.lock().await;
+        let Some(v) = self.store.active_model_version().await? else {
+            return Ok(None);
+        };
+        if self.engine.active_version().as_deref() == Some(v.version.as_str())
+            || skip == Some(v.version.as_str())
+        {
+            return Ok(None);
+        }
+        let loaded = self.load(self.version_dir(&v), v.version.clone()).await?;
+        self.engine.swap(Arc::new(loaded));
+        Ok(Some(v.version))
+    }
+
+    /// Runs [`Registry::sync_active`] every `every`: a replica serves what another one
+    /// activated within that time (plus the load).
+    pub fn spawn_follower(self, every: Duration) -> tokio::task::JoinHandle<()> {
+        tokio::spawn(async move {
+            let mut failed: Option<String> = None;
+            loop {
+                tokio::time::sleep(every).await;
+                match self.sync_active(failed.as_deref()).await {
+                    Ok(Some(version)) => {
+                        tracing::info!(%version, "serving the version another server activated")
+                    }
+                    Ok(None) => {}
+                    Err(e) => {
+                        let version = self
+                            .store
+                            .active_model_version()
+                            .await
+                            .ok()
+                            .flatten()
+                            .map(|v| v.version);
+                        tracing::error!(error = %e, ?version, "the active version does not load here; serving the previous one");
+                        failed = version;
+                    }
+                }
+            }
+        })
     }
 
     /// Loads version `id` from its files, validates it, and swaps it in. On any failure the

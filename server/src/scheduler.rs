@@ -164,15 +164,20 @@ impl Scheduler {
     }
 
     /// Runs the loop in the background: checks whether a run is due after every stored
-    /// interaction (`ingested` is notified by the upload handler) and at least every `poll`.
+    /// interaction (`ingested` is notified by the upload handler) and at least every `poll`,
+    /// while this server holds the training lease (`leadership`).
     pub fn spawn(
         self,
         ingested: Arc<tokio::sync::Notify>,
         poll: Duration,
+        leadership: crate::leadership::Leadership,
     ) -> tokio::task::JoinHandle<()> {
         tokio::spawn(async move {
             loop {
                 let _ = tokio::time::timeout(poll, ingested.notified()).await;
+                if !leadership.held() {
+                    continue;
+                }
                 match self.step().await {
                     Ok(StepOutcome::Ran {
                         run,

@@ -21,6 +21,9 @@ pub struct Application {
     scheduler: crate::scheduler::Scheduler,
 }
 
+/// How often a server on PostgreSQL checks which version the database marks active.
+pub const FOLLOW_ACTIVE_EVERY: std::time::Duration = std::time::Duration::from_secs(2);
+
 impl Application {
     /// Opens the store in `config.data` (applying migrations) and binds `config.addr`.
     pub async fn build(config: ServerConfig) -> anyhow::Result<Application> {
@@ -44,10 +47,16 @@ impl Application {
             .await
             .with_context(|| format!("binding {}", config.addr))?;
         let addr = listener.local_addr().context("reading the bound address")?;
-        let interrupted = store
-            .fail_interrupted_runs()
-            .await
-            .context("marking interrupted training runs")?;
+        // One server per SQLite file: a run left `running` was interrupted by its last stop.
+        // On PostgreSQL another server may be training now; the next holder of the training
+        // lease marks a dead holder's runs instead (crate::leadership).
+        let interrupted = match store.backend() {
+            crate::store::Backend::Sqlite => store
+                .fail_interrupted_runs()
+                .await
+                .context("marking interrupted training runs")?,
+            crate::store::Backend::Postgres => 0,
+        };
         if interrupted > 0 {
             tracing::warn!(
                 runs = interrupted,
@@ -110,21 +119,37 @@ impl Application {
         stop: impl Future<Output = ()> + Send + 'static,
     ) -> anyhow::Result<()> {
         let store = self.state.store.clone();
-        let scheduler = (self.state.config.update_interval > 0).then(|| {
-            self.scheduler.clone().spawn(
+        let leadership = self.state.leadership.clone();
+        let mut background = Vec::new();
+        if self.state.config.update_interval > 0 {
+            // Take (or wait for) the training lease before the first run can be due.
+            leadership.renew(&store).await;
+            background.push(leadership.clone().spawn(store.clone()));
+            background.push(self.scheduler.clone().spawn(
                 self.state.ingested.clone(),
                 std::time::Duration::from_secs(5),
-            )
-        });
+                leadership.clone(),
+            ));
+        }
+        if store.backend() == crate::store::Backend::Postgres {
+            // Serve what another server on the database activates.
+            background.push(
+                self.state
+                    .registry
+                    .clone()
+                    .spawn_follower(FOLLOW_ACTIVE_EVERY),
+            );
+        }
         let app = router(self.state);
         axum::serve(self.listener, app)
             .with_graceful_shutdown(stop)
             .await
             .context("serving HTTP")?;
-        if let Some(s) = scheduler {
-            // A run in progress is abandoned; the next start marks it failed.
-            s.abort();
+        for task in background {
+            // A run in progress is abandoned; the next holder of the lease marks it failed.
+            task.abort();
         }
+        leadership.release(&store).await;
         store.close().await;
         tracing::info!("server stopped");
         Ok(())

@@ -3,8 +3,9 @@
 
 use std::io::{BufRead, BufReader, Read, Write};
 use std::net::TcpStream;
+use std::path::Path;
 use std::process::{Child, Command, Stdio};
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 /// Spawns `cmd` (a `commonfate serve …` command line, possibly behind a wrapper such as
 /// `prlimit`) with warnings-only logging, waits for its "listening" line and returns the
@@ -82,4 +83,87 @@ pub fn all_interactions(addr: &str) -> Vec<serde_json::Value> {
             None => return out,
         }
     }
+}
+
+#[allow(dead_code)]
+pub fn start_worker(port: u16, seed: u64, n: u64, spool: &Path) -> Child {
+    Command::new(env!("CARGO_BIN_EXE_commonfate"))
+        .args(["work", "--server", &format!("http://127.0.0.1:{port}")])
+        .args(["--robot", "sim", "--seed", &seed.to_string()])
+        .args(["--robot-id", &format!("sim-{seed}")])
+        .args([
+            "--interactions",
+            &n.to_string(),
+            "--cameras",
+            "1",
+            "--quiet",
+        ])
+        .args(["--backoff-max", "1"])
+        .arg("--spool")
+        .arg(spool)
+        .env("RUST_LOG", "warn")
+        .env("NO_COLOR", "1")
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .expect("spawn commonfate work")
+}
+
+#[allow(dead_code)]
+/// One request to the server on `port`; (status, body).
+pub fn port_request(
+    port: u16,
+    method: &str,
+    path: &str,
+    ct: Option<&str>,
+    body: &[u8],
+) -> std::io::Result<(u16, Vec<u8>)> {
+    request(&format!("127.0.0.1:{port}"), method, path, ct, body)
+}
+
+#[allow(dead_code)]
+pub fn get_json(port: u16, path: &str) -> serde_json::Value {
+    let (st, body) = port_request(port, "GET", path, None, b"").unwrap();
+    assert_eq!(st, 200, "{path}: {}", String::from_utf8_lossy(&body));
+    serde_json::from_slice(&body).unwrap()
+}
+
+#[allow(dead_code)]
+pub fn stored(port: u16) -> u64 {
+    port_request(port, "GET", "/healthz", None, b"")
+        .ok()
+        .and_then(|(_, b)| serde_json::from_slice::<serde_json::Value>(&b).ok())
+        .and_then(|v| v["interactions"].as_u64())
+        .unwrap_or(0)
+}
+
+#[allow(dead_code)]
+pub fn wait_until(what: &str, limit: Duration, mut f: impl FnMut() -> bool) {
+    let t = Instant::now();
+    while !f() {
+        assert!(t.elapsed() < limit, "timed out waiting for {what}");
+        std::thread::sleep(Duration::from_millis(200));
+    }
+}
+
+#[allow(dead_code)]
+pub fn all_keys(port: u16) -> Vec<String> {
+    all_interactions(&format!("127.0.0.1:{port}"))
+        .iter()
+        .map(|it| it["meta"]["idempotency_key"].as_str().unwrap().to_string())
+        .collect()
+}
+
+/// A PNG of one test-split scene, for `POST /segment`.
+#[allow(dead_code)]
+pub fn test_scene_png() -> Vec<u8> {
+    let spec = commonfate_sim::dataset::DatasetSpec {
+        count: 1,
+        ..commonfate_sim::dataset::DatasetSpec::preset(commonfate_sim::dataset::Preset::Test, 1)
+    };
+    let img = commonfate_sim::dataset::sample(&spec, 0).image;
+    let mut buf = Vec::new();
+    img.write_to(&mut std::io::Cursor::new(&mut buf), image::ImageFormat::Png)
+        .unwrap();
+    buf
 }

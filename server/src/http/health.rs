@@ -20,6 +20,10 @@ pub struct Health {
     pub interactions: u64,
     /// The database engine: `sqlite` or `postgres`.
     pub database: &'static str,
+    /// This server's part in training: `leader` (it holds the training lease and runs the
+    /// scheduler), `standby` (another server holds it; this one takes over if that one
+    /// dies) or `off` (no `--update-interval`).
+    pub training: &'static str,
 }
 
 /// Routes of this resource.
@@ -41,5 +45,10 @@ pub async fn healthz(State(state): State<AppState>) -> Result<Json<Health>, ApiE
         version: env!("CARGO_PKG_VERSION"),
         interactions: n,
         database: state.store.backend().name(),
+        training: match (state.config.update_interval, state.leadership.held()) {
+            (0, _) => "off",
+            (_, true) => "leader",
+            (_, false) => "standby",
+        },
     }))
 }

@@ -64,6 +64,8 @@ pub struct AppState {
     pub registry: crate::models::Registry,
     /// Notified after every stored interaction (the training scheduler waits on it).
     pub ingested: Arc<tokio::sync::Notify>,
+    /// This server's claim to the training lease (which of several servers trains).
+    pub leadership: crate::leadership::Leadership,
 }
 
 impl AppState {
@@ -105,6 +107,7 @@ impl AppState {
             engine,
             registry,
             ingested: Arc::new(tokio::sync::Notify::new()),
+            leadership: crate::leadership::Leadership::default(),
         }
     }
 }

@@ -12,6 +12,7 @@
 
 pub mod blobs;
 pub mod interactions;
+pub mod leases;
 pub mod models;
 pub mod testing;
 
@@ -24,6 +25,7 @@ use sqlx::any::AnyPoolOptions;
 
 pub use blobs::{BlobError, BlobStore, sha256_hex};
 pub use interactions::*;
+pub use leases::Lease;
 pub use models::*;
 
 /// The SQLite migrations (`migrations/sqlite/`), embedded at compile time.
