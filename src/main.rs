@@ -29,6 +29,9 @@ enum Command {
     Serve(commonfate_server::cli::ServeArgs),
     /// Export the self-labelled examples of a server data dir as a COCO directory.
     Export(commonfate_server::cli::ExportArgs),
+    /// Copy a server's rows into another database (SQLite to PostgreSQL or back), keeping
+    /// ids; the blobs and models stay in the data directory.
+    MigrateStore(commonfate_server::cli::MigrateStoreArgs),
     /// Benchmarks: `bench segment`, `bench ingest`, `bench train`, `bench abuse`,
     /// `bench experiments`, `bench curve`.
     #[command(subcommand)]
@@ -71,6 +74,7 @@ fn main() -> anyhow::Result<()> {
         Command::Demo(args) => demo::run(args),
         Command::Serve(args) => commonfate_server::cli::serve(args),
         Command::Export(args) => commonfate_server::cli::export(args),
+        Command::MigrateStore(args) => commonfate_server::cli::migrate_store(args),
         Command::Bench(cmd) => bench::run(cmd),
         Command::Train(args) => commonfate_model::train_cli::run(args),
         Command::Work(args) => commonfate_worker::cli_work::run(args),

@@ -51,6 +51,91 @@ pub struct ExportArgs {
     pub background_windows: bool,
 }
 
+/// `commonfate migrate-store`: copy a server's rows into another database.
+#[derive(Debug, Clone, Args)]
+pub struct MigrateStoreArgs {
+    /// Server data directory (its blobs and models are used as they are, not copied).
+    #[arg(long, env = "COMMONFATE_DATA")]
+    pub data: PathBuf,
+    /// The database to copy from; default: the embedded `DATA/commonfate.sqlite`.
+    #[arg(long)]
+    pub from: Option<String>,
+    /// The database to copy into, e.g. `postgres://user:password@host/db`. Migrations are
+    /// applied to it; it must hold no rows. Afterwards start the server with
+    /// `--database-url` set to it.
+    #[arg(long)]
+    pub to: String,
+}
+
+/// Copies every row of one store into another, keeping ids, in one transaction.
+pub fn migrate_store(args: MigrateStoreArgs) -> anyhow::Result<()> {
+    use crate::store::redact_url;
+    runtime()?.block_on(async move {
+        let source_name = match &args.from {
+            Some(url) => redact_url(url),
+            None => {
+                let file = args.data.join("commonfate.sqlite");
+                // Opening a missing file would create an empty store and copy nothing.
+                anyhow::ensure!(
+                    file.is_file(),
+                    "{} does not exist: --data must be a server data directory (or give --from)",
+                    file.display()
+                );
+                file.display().to_string()
+            }
+        };
+        crate::store::Backend::of_url(&args.to)?;
+        let source = Store::connect(args.from.as_deref(), &args.data)
+            .await
+            .with_context(|| format!("opening {source_name}"))?;
+        let dest = Store::connect(Some(&args.to), &args.data)
+            .await
+            .with_context(|| format!("opening {}", redact_url(&args.to)))?;
+        let total: u64 = source.table_counts().await?.iter().map(|(_, n)| n).sum();
+        println!(
+            "copying {total} rows from {source_name} to {}",
+            redact_url(&args.to)
+        );
+        let bar = indicatif::ProgressBar::new(total).with_style(
+            indicatif::ProgressStyle::with_template("{bar:40} {pos}/{len} rows  {msg}")
+                .expect("a valid template"),
+        );
+        let mut done_before = 0u64;
+        let mut current = String::new();
+        let mut last_in_table = 0u64;
+        let counts = source
+            .copy_into(&dest, |table, copied| {
+                if table != current {
+                    done_before += last_in_table;
+                    current = table.to_string();
+                }
+                last_in_table = copied;
+                bar.set_position(done_before + copied);
+                bar.set_message(table.to_string());
+            })
+            .await
+            .context("copying")?;
+        bar.finish_and_clear();
+        let check = dest.table_counts().await?;
+        anyhow::ensure!(
+            check == counts,
+            "the destination holds {check:?} after copying {counts:?}"
+        );
+        source.close().await;
+        dest.close().await;
+        println!("| table | rows |");
+        println!("|---|---|");
+        for (t, n) in &counts {
+            println!("| {t} | {n} |");
+        }
+        println!(
+            "done: serve with --data {} --database-url <the --to URL>",
+            args.data.display()
+        );
+        Ok(())
+    })
+}
+
 fn runtime() -> anyhow::Result<tokio::runtime::Runtime> {
     tokio::runtime::Builder::new_multi_thread()
         .enable_all()

@@ -11,6 +11,7 @@
 //! in `DATA/blobs/`.
 
 pub mod blobs;
+pub mod copy;
 pub mod interactions;
 pub mod leases;
 pub mod models;
@@ -109,6 +110,9 @@ pub enum StoreError {
     /// A database URL this build cannot use.
     #[error("database URL {0}")]
     Url(String),
+    /// A copy into a store that already holds rows.
+    #[error("the destination store is not empty ({0}); copy into a new, empty database")]
+    NotEmpty(String),
     /// Migration failure at start-up.
     #[error("migrations: {0}")]
     Migrate(#[from] sqlx::migrate::MigrateError),

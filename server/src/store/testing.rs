@@ -5,9 +5,14 @@
 use std::path::Path;
 use std::sync::atomic::{AtomicU32, Ordering};
 
+use std::collections::BTreeMap;
+
+use commonfate_proto::mask::Rle;
+use commonfate_proto::wire::InteractionMeta;
 use sqlx::Connection;
 
-use super::{Store, redact_url};
+use super::{NewInteraction, NewLabel, NewView, Store, redact_url, sha256_hex};
+use crate::label::{ExampleKind, Outcome};
 
 /// The variable naming the PostgreSQL server of the tests (`postgres://user:pw@host/db`;
 /// the database in it is only used to create the tests' own).
@@ -98,4 +103,61 @@ pub async fn store_pairs(dir: &Path) -> Vec<(Store, Store)> {
         ));
     }
     out
+}
+
+fn meta(key: &str, robot: &str, bg: &str, t: u64) -> InteractionMeta {
+    InteractionMeta {
+        idempotency_key: key.into(),
+        robot_id: robot.into(),
+        model_version: Some("m1".into()),
+        hypothesis: None,
+        cameras: vec![commonfate_proto::wire::CameraMeta {
+            camera: 0,
+            pick_px: [10.0, 10.0],
+            place_px: [20.0, 20.0],
+        }],
+        gripper_angle_rad: 0.0,
+        started_at_ms: t,
+        finished_at_ms: t + 5,
+        tags: BTreeMap::from([("background".to_string(), bg.to_string())]),
+    }
+}
+
+/// A one-camera interaction under idempotency key `key` whose pick and place labels are
+/// both positive or both negative (content hash `c-<key>`), for store tests.
+pub fn interaction(key: &str, robot: &str, bg: &str, t: u64, positive: bool) -> NewInteraction {
+    let outcome = if positive {
+        Outcome::Positive
+    } else {
+        Outcome::Negative
+    };
+    let label = |kind| NewLabel {
+        kind,
+        outcome,
+        reason: "moved".into(),
+        area: 1200,
+        bbox: Some([1.0, 2.0, 30.0, 40.0]),
+        rle: Some(Rle::empty(4, 4)),
+        mask_sha256: Some(sha256_hex(format!("mask-{key}").as_bytes())),
+        threshold: 12.0,
+        noise_sigma: 1.5,
+        labeler: "test".into(),
+    };
+    NewInteraction {
+        meta: meta(key, robot, bg, t),
+        content_sha256: format!("c-{key}"),
+        received_at_ms: t + 10,
+        views: vec![NewView {
+            camera: 0,
+            width: 4,
+            height: 4,
+            before_sha256: sha256_hex(b"b"),
+            lifted_sha256: sha256_hex(b"l"),
+            after_sha256: sha256_hex(b"a"),
+            media_type: "image/png".into(),
+            pick: [10.0, 10.0],
+            place: [20.0, 20.0],
+            labels: vec![label(ExampleKind::Pick), label(ExampleKind::Place)],
+        }],
+    }
 }
