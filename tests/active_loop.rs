@@ -16,7 +16,7 @@ mod common;
 use common::{all_keys, get_json, port_request as request, start_worker, stored, wait_until};
 use std::collections::BTreeMap;
 use std::path::Path;
-use std::process::{Child, Command};
+use std::process::Child;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::time::Duration;
@@ -24,22 +24,7 @@ use std::time::Duration;
 /// Starts the server on `port` (0: a port the kernel picks, reported by the server) and
 /// returns it with the port it listens on.
 fn start_server(data: &Path, model: &Path, port: u16) -> (Child, u16) {
-    let (child, addr) = common::spawn_server(
-        Command::new(env!("CARGO_BIN_EXE_commonfate"))
-            .args(["serve", "--data"])
-            .arg(data)
-            .args(["--addr", &format!("127.0.0.1:{port}")])
-            .arg("--model")
-            .arg(model)
-            .args(["--update-interval", "50", "--train-preset", "tiny"])
-            .args(["--train-steps", "4", "--train-batch", "8"]),
-    );
-    let bound: u16 = addr
-        .rsplit_once(':')
-        .and_then(|(_, p)| p.parse().ok())
-        .unwrap_or_else(|| panic!("server address {addr}"));
-    assert!(port == 0 || bound == port, "asked for {port}, got {addr}");
-    (child, bound)
+    common::spawn_training_server(data, model, port, 50, &[])
 }
 
 #[test]

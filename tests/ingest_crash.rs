@@ -24,13 +24,23 @@ use common::{all_interactions, request, spawn_server};
 use commonfate_server::store::sha256_hex;
 use commonfate_server::synth::{SynthInteraction, multipart_body};
 
-fn start(data: &Path, database_url: Option<&str>) -> (Child, String) {
+/// Where a server keeps its rows and blobs (`None`: SQLite and the blob directory).
+#[derive(Clone, Copy)]
+struct Stores<'a> {
+    database: Option<&'a str>,
+    blobs: Option<&'a str>,
+}
+
+fn start(data: &Path, stores: Stores) -> (Child, String) {
     let mut cmd = Command::new(env!("CARGO_BIN_EXE_commonfate"));
     cmd.args(["serve", "--data"])
         .arg(data)
         .args(["--addr", "127.0.0.1:0"]);
-    if let Some(url) = database_url {
+    if let Some(url) = stores.database {
         cmd.args(["--database-url", url]);
+    }
+    if let Some(url) = stores.blobs {
+        cmd.args(["--blobs", url]);
     }
     spawn_server(&mut cmd)
 }
@@ -50,7 +60,13 @@ fn upload(addr: &str, s: &SynthInteraction) -> std::io::Result<u16> {
 
 #[test]
 fn sigkill_during_uploads_loses_nothing_and_duplicates_nothing() {
-    crash_and_resend(None, 1);
+    crash_and_resend(
+        Stores {
+            database: None,
+            blobs: None,
+        },
+        1,
+    );
 }
 
 #[test]
@@ -64,12 +80,23 @@ fn two_replicas_on_postgres_lose_nothing_when_one_is_killed_and_store_each_key_o
     let url = tokio::runtime::Runtime::new().unwrap().block_on(
         commonfate_server::store::testing::fresh_postgres_database(&server),
     );
-    crash_and_resend(Some(&url), 2);
+    // The blobs in the tests' bucket when there is one (COMMONFATE_TEST_S3_URL).
+    let blobs = commonfate_server::store::testing::fresh_s3_prefix();
+    if blobs.is_none() {
+        eprintln!("COMMONFATE_TEST_S3_URL is not set: the replicas share the blob directory");
+    }
+    crash_and_resend(
+        Stores {
+            database: Some(&url),
+            blobs: blobs.as_deref(),
+        },
+        2,
+    );
 }
 
-/// Uploads to `replicas` servers on one data directory (and database), SIGKILLs the first
+/// Uploads to `replicas` servers on one data directory and `stores`, SIGKILLs the first
 /// a third of the way, restarts it, and checks and completes the set.
-fn crash_and_resend(database_url: Option<&str>, replicas: usize) {
+fn crash_and_resend(stores: Stores, replicas: usize) {
     let dir = tempfile::tempdir().unwrap();
     let data = dir.path().join("data");
     const N: usize = 36;
@@ -79,8 +106,7 @@ fn crash_and_resend(database_url: Option<&str>, replicas: usize) {
             .collect(),
     );
 
-    let mut servers: Vec<(Child, String)> =
-        (0..replicas).map(|_| start(&data, database_url)).collect();
+    let mut servers: Vec<(Child, String)> = (0..replicas).map(|_| start(&data, stores)).collect();
     let addrs: Vec<String> = servers.iter().map(|(_, a)| a.clone()).collect();
     let acked = Arc::new(Mutex::new(BTreeSet::new()));
     let next = Arc::new(AtomicUsize::new(0));
@@ -119,7 +145,7 @@ fn crash_and_resend(database_url: Option<&str>, replicas: usize) {
     let acked_before = acked.lock().unwrap().clone();
     assert!(acked_before.len() < N, "the kill must interrupt the stream");
 
-    servers[0] = start(&data, database_url);
+    servers[0] = start(&data, stores);
     let addrs: Vec<String> = servers.iter().map(|(_, a)| a.clone()).collect();
     let addr = addrs[0].clone();
     // Every stored row is complete: its images and masks are served.
@@ -145,10 +171,11 @@ fn crash_and_resend(database_url: Option<&str>, replicas: usize) {
             }
         }
     }
-    // No blob under its final name is half-written.
+    // No blob under its final name is half-written (in a bucket a PUT is atomic; the
+    // images and masks of every row were served above).
     let blobs = data.join("blobs");
-    let mut n_blobs = 0;
-    for shard in std::fs::read_dir(&blobs).unwrap() {
+    let mut n_blobs = usize::from(stores.blobs.is_some());
+    for shard in std::fs::read_dir(&blobs).into_iter().flatten() {
         let shard = shard.unwrap();
         if shard.file_name() == "tmp" {
             continue;

@@ -17,7 +17,7 @@ mod common;
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::Path;
-use std::process::{Child, Command};
+use std::process::Child;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
@@ -25,23 +25,7 @@ use std::time::Duration;
 use common::{all_keys, get_json, port_request, start_worker, stored, wait_until};
 
 fn start_replica(data: &Path, model: &Path, db: &str, port: u16) -> (Child, u16) {
-    let (child, addr) = common::spawn_server(
-        Command::new(env!("CARGO_BIN_EXE_commonfate"))
-            .args(["serve", "--data"])
-            .arg(data)
-            .args(["--addr", &format!("127.0.0.1:{port}")])
-            .args(["--database-url", db])
-            .arg("--model")
-            .arg(model)
-            .args(["--update-interval", "40", "--train-preset", "tiny"])
-            .args(["--train-steps", "4", "--train-batch", "8"]),
-    );
-    let bound: u16 = addr
-        .rsplit_once(':')
-        .and_then(|(_, p)| p.parse().ok())
-        .unwrap_or_else(|| panic!("server address {addr}"));
-    assert!(port == 0 || bound == port, "asked for {port}, got {addr}");
-    (child, bound)
+    common::spawn_training_server(data, model, port, 40, &["--database-url", db])
 }
 
 fn role(port: u16) -> Option<String> {

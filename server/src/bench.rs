@@ -3,7 +3,8 @@
 //!
 //! Without `--url` the bench starts the server in-process on 127.0.0.1:0 with a temporary
 //! data directory, once per `--database-url` (the embedded SQLite default, PostgreSQL, or
-//! both one after the other, side by side in one table). Uploads are synthetic ([`crate::synth`]) scenes; each upload gets unique
+//! both one after the other, side by side in one table), each with the blob store of its
+//! `--blobs` (the directory, or an S3-compatible bucket). Uploads are synthetic ([`crate::synth`]) scenes; each upload gets unique
 //! bytes (a PNG text chunk) so every image is hashed, decoded, labelled and written anew.
 
 use std::sync::Arc;
@@ -50,6 +51,10 @@ pub struct BenchIngestArgs {
         conflicts_with = "url"
     )]
     pub database_urls: Vec<String>,
+    /// Blob store of the in-process server of the `--database-url` in the same position:
+    /// `dir` (the data directory, default) or `s3://bucket/prefix` (see `serve --blobs`).
+    #[arg(long = "blobs", value_name = "dir|s3://…", conflicts_with = "url")]
+    pub blobs: Vec<String>,
 }
 
 /// Runs the bench (starts its own runtime).
@@ -104,7 +109,11 @@ async fn bench(args: BenchIngestArgs) -> anyhow::Result<()> {
     let label_ms = t0.elapsed().as_secs_f64() * 1000.0 / (reps * decoded.len()) as f64;
 
     let bases = Arc::new(bases);
-    let targets: Vec<Option<String>> = match (&args.url, args.database_urls.is_empty()) {
+    anyhow::ensure!(
+        args.blobs.len() <= args.database_urls.len().max(1),
+        "more --blobs than --database-url: each --blobs goes with the --database-url in its position"
+    );
+    let databases: Vec<Option<String>> = match (&args.url, args.database_urls.is_empty()) {
         (Some(_), _) | (None, true) => vec![None],
         (None, false) => args
             .database_urls
@@ -112,8 +121,13 @@ async fn bench(args: BenchIngestArgs) -> anyhow::Result<()> {
             .map(|u| (u != "sqlite").then(|| u.clone()))
             .collect(),
     };
+    let targets: Vec<(Option<String>, Option<String>)> = databases
+        .into_iter()
+        .enumerate()
+        .map(|(i, db)| (db, args.blobs.get(i).filter(|b| *b != "dir").cloned()))
+        .collect();
     let mut columns = Vec::new();
-    for target in &targets {
+    for (target, blobs) in &targets {
         let tmp = tempfile_dir()?;
         let (url, server, name) = match &args.url {
             Some(u) => (u.trim_end_matches('/').to_string(), None, u.clone()),
@@ -121,10 +135,15 @@ async fn bench(args: BenchIngestArgs) -> anyhow::Result<()> {
                 let mut cfg = ServerConfig::defaults(tmp.join("data"));
                 cfg.ingest_queue = args.concurrency * 4 + 16;
                 cfg.database_url = target.as_deref().map(crate::config::Secret::new);
+                cfg.blobs = blobs.clone();
                 let server = InProcessServer::start(cfg).await?;
-                let name = match target {
+                let rows = match target {
                     Some(u) => format!("PostgreSQL ({})", crate::store::redact_url(u)),
-                    None => "SQLite (embedded)".to_string(),
+                    None => "SQLite".to_string(),
+                };
+                let name = match blobs {
+                    Some(b) => format!("{rows} + {b}"),
+                    None => format!("{rows} + blob directory"),
                 };
                 (server.url.clone(), Some(server), name)
             }

@@ -31,6 +31,9 @@ pub struct ExportArgs {
     /// --database-url`).
     #[arg(long, env = "COMMONFATE_DATABASE_URL", hide_env_values = true)]
     pub database_url: Option<String>,
+    /// The server's blob bucket, when it is not `DATA/blobs` (see `serve --blobs`).
+    #[arg(long, env = "COMMONFATE_BLOBS")]
+    pub blobs: Option<String>,
     /// Output directory (gets `annotations.json` and `images/`).
     #[arg(long)]
     pub coco: PathBuf,
@@ -157,9 +160,13 @@ pub fn serve(args: ServeArgs) -> anyhow::Result<()> {
 /// Exports the COCO directory.
 pub fn export(args: ExportArgs) -> anyhow::Result<()> {
     runtime()?.block_on(async move {
-        let store = Store::connect(args.database_url.as_deref(), &args.data)
-            .await
-            .with_context(|| format!("opening the store of {}", args.data.display()))?;
+        let store = Store::connect_with_blobs(
+            args.database_url.as_deref(),
+            args.blobs.as_deref(),
+            &args.data,
+        )
+        .await
+        .with_context(|| format!("opening the store of {}", args.data.display()))?;
         let sel = CocoSelection {
             camera: args.camera,
             kind: args.kind,

@@ -57,6 +57,13 @@ pub struct ServerConfig {
     #[arg(long, env = "COMMONFATE_DATABASE_URL", hide_env_values = true)]
     pub database_url: Option<Secret>,
 
+    /// Where the images and masks go: `s3://bucket/prefix`, an S3-compatible bucket
+    /// (endpoint, region and credentials from `AWS_ENDPOINT`, `AWS_DEFAULT_REGION`,
+    /// `AWS_ACCESS_KEY_ID`, `AWS_SECRET_ACCESS_KEY`; `AWS_ALLOW_HTTP=true` for plain HTTP).
+    /// Unset: the directory `DATA/blobs`. Checked with a write and a read at start-up.
+    #[arg(long, env = "COMMONFATE_BLOBS")]
+    pub blobs: Option<String>,
+
     /// Address to listen on (port 0 picks a free port).
     #[arg(long, env = "COMMONFATE_ADDR", default_value = "127.0.0.1:8080")]
     pub addr: SocketAddr,

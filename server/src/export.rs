@@ -33,13 +33,24 @@ pub async fn export_coco(
     let ds = build_dataset(&rows, export_file_name);
     let images = out.join("images");
     std::fs::create_dir_all(&images).with_context(|| format!("creating {}", images.display()))?;
-    for r in &rows {
-        let bytes = store.blobs().get(&r.image_sha256)?.with_context(|| {
-            format!("blob {} of label {} is missing", r.image_sha256, r.label.id)
-        })?;
-        let path = images.join(export_file_name(r));
-        std::fs::write(&path, bytes).with_context(|| format!("writing {}", path.display()))?;
-    }
+    // Blob reads block (a bucket's requests wait on the runtime): off the async workers.
+    let blobs = store.blobs().clone();
+    let files: Vec<(String, String, u64)> = rows
+        .iter()
+        .map(|r| (r.image_sha256.clone(), export_file_name(r), r.label.id))
+        .collect();
+    tokio::task::spawn_blocking(move || -> anyhow::Result<()> {
+        for (sha, name, label) in files {
+            let bytes = blobs
+                .get(&sha)?
+                .with_context(|| format!("blob {sha} of label {label} is missing"))?;
+            let path = images.join(name);
+            std::fs::write(&path, bytes).with_context(|| format!("writing {}", path.display()))?;
+        }
+        Ok(())
+    })
+    .await
+    .context("the export thread")??;
     ds.validate()
         .context("exported dataset does not validate (a bug)")?;
     ds.save(out)

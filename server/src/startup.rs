@@ -33,7 +33,7 @@ impl Application {
         commonfate_model::config::NetConfig::preset(&config.train_preset)
             .context("--train-preset")?;
         let database_url = config.database_url.as_ref().map(|u| u.expose());
-        let store = Store::connect(database_url, &config.data)
+        let store = Store::connect_with_blobs(database_url, config.blobs.as_deref(), &config.data)
             .await
             .with_context(|| match database_url {
                 Some(url) => format!(

@@ -167,3 +167,40 @@ pub fn test_scene_png() -> Vec<u8> {
         .unwrap();
     buf
 }
+
+/// Starts `commonfate serve` on `port` (0: a port the kernel picks) from `model`, retraining
+/// the tiny preset for a few steps every `interval` labelled interactions, with `extra`
+/// arguments; returns it with the port it listens on.
+#[allow(dead_code)]
+pub fn spawn_training_server(
+    data: &Path,
+    model: &Path,
+    port: u16,
+    interval: u64,
+    extra: &[&str],
+) -> (Child, u16) {
+    let (child, addr) = spawn_server(
+        Command::new(env!("CARGO_BIN_EXE_commonfate"))
+            .args(["serve", "--data"])
+            .arg(data)
+            .args(["--addr", &format!("127.0.0.1:{port}")])
+            .arg("--model")
+            .arg(model)
+            .args(["--update-interval", &interval.to_string()])
+            .args([
+                "--train-preset",
+                "tiny",
+                "--train-steps",
+                "4",
+                "--train-batch",
+                "8",
+            ])
+            .args(extra),
+    );
+    let bound: u16 = addr
+        .rsplit_once(':')
+        .and_then(|(_, p)| p.parse().ok())
+        .unwrap_or_else(|| panic!("server address {addr}"));
+    assert!(port == 0 || bound == port, "asked for {port}, got {addr}");
+    (child, bound)
+}

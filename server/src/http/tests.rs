@@ -355,7 +355,13 @@ async fn malformed_uploads_get_4xx_and_store_nothing() {
     }
     assert_eq!(app.state.store.count_interactions().await.unwrap(), 0);
     // not one blob written either
-    let blobs = app.state.store.blobs().root().to_path_buf();
+    let blobs = app
+        .state
+        .store
+        .blobs()
+        .root()
+        .expect("a blob directory")
+        .to_path_buf();
     let n = std::fs::read_dir(&blobs)
         .unwrap()
         .filter(|e| e.as_ref().unwrap().file_name() != "tmp")

@@ -234,11 +234,11 @@ impl Store {
                             )
                         };
                         let upper = if t.name == "views" {
-                            let next: Option<i64> = sqlx::query_scalar(&format!(
+                            let next: Option<i64> = sqlx::query_scalar(
                                 "SELECT MAX(interaction_id) FROM (SELECT DISTINCT interaction_id \
                                  FROM views WHERE interaction_id > $1 ORDER BY interaction_id \
-                                 LIMIT $2) AS page"
-                            ))
+                                 LIMIT $2) AS page",
+                            )
                             .bind(after)
                             .bind(PAGE)
                             .fetch_one(&self.pool)

@@ -8,6 +8,7 @@ use std::time::Duration;
 
 use sqlx::Row;
 
+use super::models::now_ms;
 use super::{Store, StoreError};
 
 /// A lease as stored.
@@ -19,13 +20,6 @@ pub struct Lease {
     pub acquired_at_ms: i64,
     /// When it lapses unless renewed, unix ms.
     pub expires_at_ms: i64,
-}
-
-fn now_ms() -> i64 {
-    std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .map(|d| d.as_millis() as i64)
-        .unwrap_or(0)
 }
 
 impl Store {

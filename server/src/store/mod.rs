@@ -144,12 +144,41 @@ impl Store {
         Store::connect(None, data_dir).await
     }
 
+    /// [`Store::connect`] with the blobs in `blobs_url` (`s3://bucket/prefix`; `None`: the
+    /// directory `data_dir/blobs`).
+    pub async fn connect_with_blobs(
+        database_url: Option<&str>,
+        blobs_url: Option<&str>,
+        data_dir: &Path,
+    ) -> Result<Store, StoreError> {
+        let blobs = match blobs_url {
+            Some(url) => {
+                let b = BlobStore::open_url(url)?;
+                let probe = b.clone();
+                tokio::task::spawn_blocking(move || probe.check())
+                    .await
+                    .map_err(|e| BlobError::Config(format!("checking {url}: {e}")))??;
+                Some(b)
+            }
+            None => None,
+        };
+        Store::connect_inner(database_url, blobs, data_dir).await
+    }
+
     /// Opens the store: rows in `database_url` (`sqlite:…` or `postgres://…`; `None` is the
     /// embedded `DATA/commonfate.sqlite`), blobs in `data_dir/blobs`. Applies pending
     /// migrations; on PostgreSQL several servers starting at once take turns (sqlx holds an
     /// advisory lock while it migrates).
     #[tracing::instrument(skip_all, fields(data = %data_dir.display()))]
     pub async fn connect(database_url: Option<&str>, data_dir: &Path) -> Result<Store, StoreError> {
+        Store::connect_inner(database_url, None, data_dir).await
+    }
+
+    async fn connect_inner(
+        database_url: Option<&str>,
+        blobs: Option<BlobStore>,
+        data_dir: &Path,
+    ) -> Result<Store, StoreError> {
         sqlx::any::install_default_drivers();
         // A URL this build cannot use is refused before anything is created.
         if let Some(u) = database_url {
@@ -191,7 +220,11 @@ impl Store {
         };
         tracing::info!(database = %redact_url(&url), backend = backend.name(), "store");
         backend.migrator().run(&pool).await?;
-        let blobs = BlobStore::open(data_dir.join("blobs"))?;
+        let blobs = match blobs {
+            Some(b) => b,
+            None => BlobStore::open(data_dir.join("blobs"))?,
+        };
+        tracing::info!(blobs = %blobs.describe(), "blob store");
         Ok(Store::from_parts(pool, backend, blobs))
     }
 

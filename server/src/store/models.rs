@@ -193,7 +193,8 @@ pub struct NewTrainingRun {
     pub loss: String,
 }
 
-fn now_ms() -> i64 {
+/// Wall-clock time, unix ms.
+pub(crate) fn now_ms() -> i64 {
     std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
         .map(|d| d.as_millis() as i64)

@@ -1,6 +1,9 @@
-//! Stores for tests on every backend this machine offers: always SQLite in a directory,
-//! and PostgreSQL when `COMMONFATE_TEST_POSTGRES_URL` names a server the tests may create
-//! databases on (`.ci/run` starts one). Each call gets fresh, migrated databases.
+//! Stores for tests on every backend this machine offers: always SQLite with a blob
+//! directory; PostgreSQL when `COMMONFATE_TEST_POSTGRES_URL` names a server the tests may
+//! create databases on; and blobs in a bucket when `COMMONFATE_TEST_S3_URL` names one
+//! (`s3://bucket`, with the `AWS_*` variables of its endpoint). `.ci/run` starts both
+//! servers (scripts/start_postgres.sh, scripts/start_s3.sh). Each call gets fresh, migrated
+//! databases and a fresh prefix in the bucket.
 
 use std::path::Path;
 use std::sync::atomic::{AtomicU32, Ordering};
@@ -18,6 +21,30 @@ use crate::label::{ExampleKind, Outcome};
 /// the database in it is only used to create the tests' own).
 pub const TEST_POSTGRES_ENV: &str = "COMMONFATE_TEST_POSTGRES_URL";
 
+/// The variable naming the bucket of the tests (`s3://bucket`).
+pub const TEST_S3_ENV: &str = "COMMONFATE_TEST_S3_URL";
+
+/// A fresh `s3://bucket/prefix` in the tests' bucket, if one is configured.
+pub fn fresh_s3_prefix() -> Option<String> {
+    let bucket = std::env::var(TEST_S3_ENV).ok().filter(|s| !s.is_empty())?;
+    Some(format!(
+        "{}/t-{}",
+        bucket.trim_end_matches('/'),
+        unique_suffix('-')
+    ))
+}
+
+/// `pid<sep>micros<sep>seq`: unique to this call among all test processes.
+fn unique_suffix(sep: char) -> String {
+    static SEQ: AtomicU32 = AtomicU32::new(0);
+    let micros = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_micros())
+        .unwrap_or(0);
+    let seq = SEQ.fetch_add(1, Ordering::Relaxed);
+    format!("{}{sep}{micros}{sep}{seq}", std::process::id())
+}
+
 /// The PostgreSQL server of the tests, if one is configured.
 pub fn postgres_server() -> Option<String> {
     std::env::var(TEST_POSTGRES_ENV)
@@ -31,16 +58,7 @@ pub fn postgres_server() -> Option<String> {
 /// When the server named by [`TEST_POSTGRES_ENV`] cannot be reached: a configured backend
 /// that does not answer fails the test instead of being skipped.
 pub async fn fresh_postgres_database(server: &str) -> String {
-    static SEQ: AtomicU32 = AtomicU32::new(0);
-    let name = format!(
-        "cf_test_{}_{}_{}",
-        std::process::id(),
-        std::time::SystemTime::now()
-            .duration_since(std::time::UNIX_EPOCH)
-            .map(|d| d.as_micros())
-            .unwrap_or(0),
-        SEQ.fetch_add(1, Ordering::Relaxed)
-    );
+    let name = format!("cf_test_{}", unique_suffix('_'));
     let mut admin = sqlx::PgConnection::connect(server)
         .await
         .unwrap_or_else(|e| {
@@ -81,6 +99,18 @@ pub async fn stores(dir: &Path) -> Vec<Store> {
             );
         }
         None => eprintln!("{TEST_POSTGRES_ENV} is not set: the store tests ran on SQLite only"),
+    }
+    if let Some(blobs) = fresh_s3_prefix() {
+        // The rows on PostgreSQL when there is one, the blobs in the bucket.
+        let url = match postgres_server() {
+            Some(server) => Some(fresh_postgres_database(&server).await),
+            None => None,
+        };
+        out.push(
+            Store::connect_with_blobs(url.as_deref(), Some(&blobs), &dir.join("bucket"))
+                .await
+                .unwrap_or_else(|e| panic!("{blobs}: {e}")),
+        );
     }
     out
 }
