@@ -1,5 +1,6 @@
-//! Two server replicas on one PostgreSQL database and one data directory, end to end with
-//! the real binaries: each replica takes the uploads of one sim worker and `POST /segment`
+//! Two server replicas on one PostgreSQL database, one blob bucket (when
+//! `COMMONFATE_TEST_S3_URL` names one, else the shared blob directory) and one data
+//! directory for the model files, end to end with the real binaries: each replica takes the uploads of one sim worker and `POST /segment`
 //! calls, and both may train (`--update-interval`), but only the holder of the training
 //! lease does. Midway the leader is SIGKILLed; the other replica takes the lease over and
 //! goes on training, then the killed one is restarted on its port and its worker drains its
@@ -24,8 +25,18 @@ use std::time::Duration;
 
 use common::{all_keys, get_json, port_request, start_worker, stored, wait_until};
 
-fn start_replica(data: &Path, model: &Path, db: &str, port: u16) -> (Child, u16) {
-    common::spawn_training_server(data, model, port, 40, &["--database-url", db])
+fn start_replica(
+    data: &Path,
+    model: &Path,
+    db: &str,
+    blobs: Option<&str>,
+    port: u16,
+) -> (Child, u16) {
+    let mut extra = vec!["--database-url", db];
+    if let Some(b) = blobs {
+        extra.extend(["--blobs", b]);
+    }
+    common::spawn_training_server(data, model, port, 40, &extra)
 }
 
 fn role(port: u16) -> Option<String> {
@@ -62,6 +73,12 @@ fn two_replicas_share_the_work_and_training_moves_when_the_leader_is_killed() {
     let db = tokio::runtime::Runtime::new().unwrap().block_on(
         commonfate_server::store::testing::fresh_postgres_database(&server),
     );
+    // The blobs in the tests' bucket when there is one (COMMONFATE_TEST_S3_URL).
+    let blobs = commonfate_server::store::testing::fresh_s3_prefix();
+    if blobs.is_none() {
+        eprintln!("COMMONFATE_TEST_S3_URL is not set: the replicas share the blob directory");
+    }
+    let blobs = blobs.as_deref();
     let dir = tempfile::tempdir().unwrap();
     let data = dir.path().join("data");
     let model = dir.path().join("model0");
@@ -72,8 +89,8 @@ fn two_replicas_share_the_work_and_training_moves_when_the_leader_is_killed() {
     )
     .unwrap();
     // The first replica registers --model; the second finds it stored.
-    let (a, port_a) = start_replica(&data, &model, &db, 0);
-    let (b, port_b) = start_replica(&data, &model, &db, 0);
+    let (a, port_a) = start_replica(&data, &model, &db, blobs, 0);
+    let (b, port_b) = start_replica(&data, &model, &db, blobs, 0);
     let mut replicas = BTreeMap::from([(port_a, a), (port_b, b)]);
     let limit = Duration::from_secs(600);
     wait_until("one leader", Duration::from_secs(30), || {
@@ -138,7 +155,7 @@ fn two_replicas_share_the_work_and_training_moves_when_the_leader_is_killed() {
         || role(other).as_deref() == Some("leader"),
     );
     // Restart the killed one on its port: it stands by, and its worker's spool drains into it.
-    let (restarted, _) = start_replica(&data, &model, &db, leader);
+    let (restarted, _) = start_replica(&data, &model, &db, blobs, leader);
     replicas.insert(leader, restarted);
     assert_eq!(role(leader).as_deref(), Some("standby"));
     for (name, w) in [("worker 1", &mut w1), ("worker 2", &mut w2)] {
