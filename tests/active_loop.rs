@@ -31,13 +31,7 @@ fn start_server(data: &Path, model: &Path, port: u16) -> (Child, u16) {
 fn two_sim_workers_retrain_and_survive_sigkill_of_server_and_worker() {
     let dir = tempfile::tempdir().unwrap();
     let data = dir.path().join("data");
-    let model = dir.path().join("model0");
-    commonfate_model::train::write_untrained(
-        &model,
-        &commonfate_model::config::NetConfig::tiny(),
-        0,
-    )
-    .unwrap();
+    let model = common::untrained_tiny_model(dir.path());
     // The first start takes any free port; the restart after SIGKILL asks for the same one.
     let (mut server, port) = start_server(&data, &model, 0);
     let spools = [dir.path().join("spool-1"), dir.path().join("spool-2")];

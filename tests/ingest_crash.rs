@@ -80,11 +80,7 @@ fn two_replicas_on_postgres_lose_nothing_when_one_is_killed_and_store_each_key_o
     let url = tokio::runtime::Runtime::new().unwrap().block_on(
         commonfate_server::store::testing::fresh_postgres_database(&server),
     );
-    // The blobs in the tests' bucket when there is one (COMMONFATE_TEST_S3_URL).
-    let blobs = commonfate_server::store::testing::fresh_s3_prefix();
-    if blobs.is_none() {
-        eprintln!("COMMONFATE_TEST_S3_URL is not set: the replicas share the blob directory");
-    }
+    let blobs = common::replicas_bucket();
     crash_and_resend(
         Stores {
             database: Some(&url),

@@ -73,21 +73,11 @@ fn two_replicas_share_the_work_and_training_moves_when_the_leader_is_killed() {
     let db = tokio::runtime::Runtime::new().unwrap().block_on(
         commonfate_server::store::testing::fresh_postgres_database(&server),
     );
-    // The blobs in the tests' bucket when there is one (COMMONFATE_TEST_S3_URL).
-    let blobs = commonfate_server::store::testing::fresh_s3_prefix();
-    if blobs.is_none() {
-        eprintln!("COMMONFATE_TEST_S3_URL is not set: the replicas share the blob directory");
-    }
+    let blobs = common::replicas_bucket();
     let blobs = blobs.as_deref();
     let dir = tempfile::tempdir().unwrap();
     let data = dir.path().join("data");
-    let model = dir.path().join("model0");
-    commonfate_model::train::write_untrained(
-        &model,
-        &commonfate_model::config::NetConfig::tiny(),
-        0,
-    )
-    .unwrap();
+    let model = common::untrained_tiny_model(dir.path());
     // The first replica registers --model; the second finds it stored.
     let (a, port_a) = start_replica(&data, &model, &db, blobs, 0);
     let (b, port_b) = start_replica(&data, &model, &db, blobs, 0);

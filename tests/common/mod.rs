@@ -204,3 +204,27 @@ pub fn spawn_training_server(
     assert!(port == 0 || bound == port, "asked for {port}, got {addr}");
     (child, bound)
 }
+
+/// An untrained tiny-preset model directory under `dir` (the servers' `--model`).
+#[allow(dead_code)]
+pub fn untrained_tiny_model(dir: &Path) -> std::path::PathBuf {
+    let model = dir.join("model0");
+    commonfate_model::train::write_untrained(
+        &model,
+        &commonfate_model::config::NetConfig::tiny(),
+        0,
+    )
+    .unwrap();
+    model
+}
+
+/// A fresh prefix in the tests' bucket for replicas' `--blobs`, when one is configured
+/// (COMMONFATE_TEST_S3_URL); `None`: the replicas share the blob directory.
+#[allow(dead_code)]
+pub fn replicas_bucket() -> Option<String> {
+    let blobs = commonfate_server::store::testing::fresh_s3_prefix();
+    if blobs.is_none() {
+        eprintln!("COMMONFATE_TEST_S3_URL is not set: the replicas share the blob directory");
+    }
+    blobs
+}

@@ -17,13 +17,16 @@ enum Ty {
     Text,
 }
 
-/// A table, in an order where every referenced row comes first, with the column that
-/// pages through it (`None`: small, copied at once) and whether `id` is an identity
-/// column whose sequence PostgreSQL must move past the copied ids.
+/// A table, in an order where every referenced row comes first, with the integer column
+/// that pages through it (`None`: small, copied at once; a page is every row of the next
+/// [`PAGE`] distinct values, so a key shared by several rows, like the views' interaction,
+/// is never split), its row order, and whether `id` is an identity column whose sequence
+/// PostgreSQL must move past the copied ids.
 struct Table {
     name: &'static str,
     columns: &'static [(&'static str, Ty)],
     page_by: Option<&'static str>,
+    order_by: &'static str,
     identity: bool,
 }
 
@@ -34,6 +37,7 @@ const TABLES: &[Table] = &[
         name: "robots",
         columns: &[("id", Text), ("first_seen_ms", Int), ("last_seen_ms", Int)],
         page_by: None,
+        order_by: "",
         identity: false,
     },
     Table {
@@ -52,6 +56,7 @@ const TABLES: &[Table] = &[
             ("num_cameras", Int),
         ],
         page_by: Some("id"),
+        order_by: "id",
         identity: true,
     },
     Table {
@@ -71,6 +76,7 @@ const TABLES: &[Table] = &[
             ("place_y", Float),
         ],
         page_by: Some("interaction_id"),
+        order_by: "interaction_id, camera",
         identity: false,
     },
     Table {
@@ -91,6 +97,7 @@ const TABLES: &[Table] = &[
             ("labeler", Text),
         ],
         page_by: Some("id"),
+        order_by: "id",
         identity: true,
     },
     Table {
@@ -108,6 +115,7 @@ const TABLES: &[Table] = &[
             ("onnx_sha256", Text),
         ],
         page_by: Some("id"),
+        order_by: "id",
         identity: true,
     },
     Table {
@@ -118,6 +126,7 @@ const TABLES: &[Table] = &[
             ("activated_at_ms", Int),
         ],
         page_by: None,
+        order_by: "",
         identity: false,
     },
     Table {
@@ -138,11 +147,12 @@ const TABLES: &[Table] = &[
             ("message", Text),
         ],
         page_by: Some("id"),
+        order_by: "id",
         identity: true,
     },
 ];
 
-/// Rows read per page of a paged table (views: interactions per page).
+/// Distinct key values per page of a paged table.
 const PAGE: i64 = 500;
 
 /// Rows copied, per table, in copy order.
@@ -169,6 +179,38 @@ fn read(row: &AnyRow, columns: &[(&str, Ty)]) -> Result<Vec<Value>, StoreError> 
 }
 
 impl Store {
+    /// The rows of `t` whose `key` is among the next [`PAGE`] distinct values above
+    /// `after`, in `t.order_by`; `None` when there are no more.
+    async fn next_page(
+        &self,
+        t: &Table,
+        key: &str,
+        cols: &str,
+        after: i64,
+    ) -> Result<Option<Vec<AnyRow>>, StoreError> {
+        let upper: Option<i64> = sqlx::query_scalar(&format!(
+            "SELECT MAX({key}) FROM (SELECT DISTINCT {key} FROM {0} WHERE {key} > $1 \
+             ORDER BY {key} LIMIT $2) AS page",
+            t.name
+        ))
+        .bind(after)
+        .bind(PAGE)
+        .fetch_one(&self.pool)
+        .await?;
+        let Some(upper) = upper else {
+            return Ok(None);
+        };
+        let rows = sqlx::query(&format!(
+            "SELECT {cols} FROM {} WHERE {key} > $1 AND {key} <= $2 ORDER BY {}",
+            t.name, t.order_by
+        ))
+        .bind(after)
+        .bind(upper)
+        .fetch_all(&self.pool)
+        .await?;
+        Ok(Some(rows))
+    }
+
     /// Rows per table of the store (the tables [`Store::copy_into`] copies).
     pub async fn table_counts(&self) -> Result<CopyCounts, StoreError> {
         let mut out = Vec::new();
@@ -215,47 +257,10 @@ impl Store {
             let mut after = i64::MIN;
             loop {
                 let rows = match t.page_by {
-                    Some(key) => {
-                        let order = if t.name == "views" {
-                            "interaction_id, camera"
-                        } else {
-                            key
-                        };
-                        // views: every camera of PAGE interactions; others: PAGE rows.
-                        let sql = if t.name == "views" {
-                            format!(
-                                "SELECT {cols} FROM {} WHERE {key} > $1 AND {key} <= $2 ORDER BY {order}",
-                                t.name
-                            )
-                        } else {
-                            format!(
-                                "SELECT {cols} FROM {} WHERE {key} > $1 ORDER BY {order} LIMIT $2",
-                                t.name
-                            )
-                        };
-                        let upper = if t.name == "views" {
-                            let next: Option<i64> = sqlx::query_scalar(
-                                "SELECT MAX(interaction_id) FROM (SELECT DISTINCT interaction_id \
-                                 FROM views WHERE interaction_id > $1 ORDER BY interaction_id \
-                                 LIMIT $2) AS page",
-                            )
-                            .bind(after)
-                            .bind(PAGE)
-                            .fetch_one(&self.pool)
-                            .await?;
-                            match next {
-                                Some(n) => n,
-                                None => break,
-                            }
-                        } else {
-                            PAGE
-                        };
-                        sqlx::query(&sql)
-                            .bind(after)
-                            .bind(upper)
-                            .fetch_all(&self.pool)
-                            .await?
-                    }
+                    Some(key) => match self.next_page(t, key, &cols, after).await? {
+                        Some(rows) => rows,
+                        None => break,
+                    },
                     None if copied == 0 => {
                         sqlx::query(&format!("SELECT {cols} FROM {}", t.name))
                             .fetch_all(&self.pool)
