@@ -1,7 +1,8 @@
 # The rows in PostgreSQL and the images in an S3-compatible bucket (MinIO), with two server
 # replicas behind ports 8080 and 8081:
 #   docker compose -f deploy/compose.yaml -f deploy/compose.scale.yaml up
-# The replicas share the server-data volume for the model files.
+# Each replica has a data volume of its own: the model files are in the bucket too, and a
+# replica fetches a version it has not seen from there.
 x-scale-env: &scale-env
   COMMONFATE_DATABASE_URL: postgres://commonfate:commonfate@postgres:5432/commonfate
   COMMONFATE_BLOBS: s3://commonfate/blobs
@@ -52,7 +53,8 @@ services:
       COMMONFATE_UPDATE_INTERVAL: "100"
       COMMONFATE_LOG_JSON: "true"
     ports: ["8081:8080"]
-    volumes: ["server-data:/var/lib/commonfate"]
+    volumes: ["server-2-data:/var/lib/commonfate"]
 volumes:
+  server-2-data: {}
   postgres-data: {}
   minio-data: {}

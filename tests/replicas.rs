@@ -1,7 +1,8 @@
-//! Two server replicas on one PostgreSQL database, one blob bucket (when
-//! `COMMONFATE_TEST_S3_URL` names one, else the shared blob directory) and one data
-//! directory for the model files, end to end with the real binaries: each replica takes the uploads of one sim worker and `POST /segment`
-//! calls, and both may train (`--update-interval`), but only the holder of the training
+//! Two server replicas on one PostgreSQL database, end to end with the real binaries. With
+//! a blob bucket (when `COMMONFATE_TEST_S3_URL` names one) each replica has a data
+//! directory of its own, as on two machines, and fetches the model versions the other
+//! trained from the bucket; without one they share a data directory (blobs and model
+//! files). Each replica takes the uploads of one sim worker and `POST /segment` calls, and both may train (`--update-interval`), but only the holder of the training
 //! lease does. Midway the leader is SIGKILLed; the other replica takes the lease over and
 //! goes on training, then the killed one is restarted on its port and its worker drains its
 //! spool into it. At the end:
@@ -76,11 +77,15 @@ fn two_replicas_share_the_work_and_training_moves_when_the_leader_is_killed() {
     let blobs = common::replicas_bucket();
     let blobs = blobs.as_deref();
     let dir = tempfile::tempdir().unwrap();
-    let data = dir.path().join("data");
+    let (data_a, data_b) = match blobs {
+        Some(_) => (dir.path().join("data-a"), dir.path().join("data-b")),
+        None => (dir.path().join("data"), dir.path().join("data")),
+    };
     let model = common::untrained_tiny_model(dir.path());
     // The first replica registers --model; the second finds it stored.
-    let (a, port_a) = start_replica(&data, &model, &db, blobs, 0);
-    let (b, port_b) = start_replica(&data, &model, &db, blobs, 0);
+    let (a, port_a) = start_replica(&data_a, &model, &db, blobs, 0);
+    let (b, port_b) = start_replica(&data_b, &model, &db, blobs, 0);
+    let data_of = BTreeMap::from([(port_a, data_a.clone()), (port_b, data_b.clone())]);
     let mut replicas = BTreeMap::from([(port_a, a), (port_b, b)]);
     let limit = Duration::from_secs(600);
     wait_until("one leader", Duration::from_secs(30), || {
@@ -145,7 +150,7 @@ fn two_replicas_share_the_work_and_training_moves_when_the_leader_is_killed() {
         || role(other).as_deref() == Some("leader"),
     );
     // Restart the killed one on its port: it stands by, and its worker's spool drains into it.
-    let (restarted, _) = start_replica(&data, &model, &db, blobs, leader);
+    let (restarted, _) = start_replica(&data_of[&leader], &model, &db, blobs, leader);
     replicas.insert(leader, restarted);
     assert_eq!(role(leader).as_deref(), Some("standby"));
     for (name, w) in [("worker 1", &mut w1), ("worker 2", &mut w2)] {
@@ -204,6 +209,13 @@ fn two_replicas_share_the_work_and_training_moves_when_the_leader_is_killed() {
         .unwrap()
         .len();
     assert!(n_models >= 3, "only {n_models} model versions");
+    if blobs.is_some() {
+        // Each replica loaded versions the other one trained, from the bucket.
+        for d in [&data_a, &data_b] {
+            let here = std::fs::read_dir(d.join("models")).unwrap().count();
+            assert!(here >= 2, "{} holds {here} versions", d.display());
+        }
+    }
     assert!(ok > 0);
     for (_, mut r) in replicas {
         r.kill().unwrap();

@@ -96,6 +96,44 @@ pub fn onnx_sha256(dir: &Path) -> Result<String, RegistryError> {
     Ok(format!("{:x}", h.finalize()))
 }
 
+/// Whether `name` is one of the files a model directory holds.
+fn is_model_file(name: &str) -> bool {
+    REQUIRED_FILES.contains(&name) || OPTIONAL_FILES.contains(&name)
+}
+
+/// The model files of `dir` with their sha256 and bytes.
+type ModelFiles = std::collections::BTreeMap<String, (String, Vec<u8>)>;
+
+fn read_files(dir: &Path) -> Result<ModelFiles, RegistryError> {
+    let mut files = ModelFiles::new();
+    for f in REQUIRED_FILES.iter().chain(OPTIONAL_FILES.iter()) {
+        let p = dir.join(f);
+        if !p.is_file() {
+            continue;
+        }
+        let bytes = std::fs::read(&p).map_err(io(format!("reading {}", p.display())))?;
+        files.insert(f.to_string(), (crate::store::sha256_hex(&bytes), bytes));
+    }
+    Ok(files)
+}
+
+fn put_files(blobs: &crate::store::BlobStore, files: &ModelFiles) -> Result<(), RegistryError> {
+    let refs: Vec<(&str, &[u8])> = files
+        .values()
+        .map(|(sha, bytes)| (sha.as_str(), bytes.as_slice()))
+        .collect();
+    blobs.put_many(&refs).map_err(StoreError::from)?;
+    Ok(())
+}
+
+fn write_synced(path: &Path, bytes: &[u8]) -> Result<(), RegistryError> {
+    use std::io::Write;
+    let mut f = std::fs::File::create(path).map_err(io(format!("creating {}", path.display())))?;
+    f.write_all(bytes)
+        .and_then(|()| f.sync_all())
+        .map_err(io(format!("writing {}", path.display())))
+}
+
 fn fsync_dir(dir: &Path) -> Result<(), RegistryError> {
     std::fs::File::open(dir)
         .and_then(|f| f.sync_all())
@@ -126,9 +164,142 @@ impl Registry {
         &self.engine
     }
 
-    /// Directory of a stored version.
+    /// Directory of a stored version on this server (it may not be here yet: see
+    /// [`Registry::local_dir`]).
     pub fn version_dir(&self, v: &ModelVersion) -> PathBuf {
         self.models_dir.join(&v.dir)
+    }
+
+    /// Whether this server has, or can fetch, the files of `v`.
+    pub fn available(&self, v: &ModelVersion) -> bool {
+        self.version_dir(v).is_dir() || (self.store.blobs().is_bucket() && v.files.is_some())
+    }
+
+    /// The directory of `v` on this server. A version registered by another server with
+    /// the blobs in a bucket is fetched from there first: each file is checked against its
+    /// recorded sha256, written into a staging directory and renamed into place, so a
+    /// directory under its final name is always complete.
+    pub async fn local_dir(&self, v: &ModelVersion) -> Result<PathBuf, RegistryError> {
+        let dest = self.version_dir(v);
+        if dest.is_dir() {
+            return Ok(dest);
+        }
+        let blobs = self.store.blobs().clone();
+        let (Some(files), true) = (v.files.clone(), blobs.is_bucket()) else {
+            return Err(RegistryError::Invalid(format!(
+                "{} has no directory {} on this server{}",
+                v.version,
+                dest.display(),
+                if blobs.is_bucket() {
+                    " and its files were not recorded in the bucket (it was registered by an older server)"
+                } else {
+                    ""
+                }
+            )));
+        };
+        let (models_dir, version) = (self.models_dir.clone(), v.version.clone());
+        blocking(move || {
+            let started = std::time::Instant::now();
+            std::fs::create_dir_all(&models_dir)
+                .map_err(io(format!("creating {}", models_dir.display())))?;
+            let tmp = models_dir.join(format!(
+                ".fetch-{}-{}",
+                std::process::id(),
+                rand::random::<u64>()
+            ));
+            let fetched = (|| -> Result<u64, RegistryError> {
+                std::fs::create_dir_all(&tmp).map_err(io(format!("creating {}", tmp.display())))?;
+                let mut bytes_total = 0;
+                for (file, sha) in &files {
+                    if !is_model_file(file) {
+                        return Err(RegistryError::Invalid(format!(
+                            "{version}: recorded file {file:?} is not a model file"
+                        )));
+                    }
+                    let bytes = blobs.get(sha).map_err(StoreError::from)?.ok_or_else(|| {
+                        RegistryError::Invalid(format!(
+                            "{version}: {file} (blob {sha}) is missing from {}",
+                            blobs.describe()
+                        ))
+                    })?;
+                    if crate::store::sha256_hex(&bytes) != *sha {
+                        return Err(RegistryError::Invalid(format!(
+                            "{version}: {file} from {} does not match its sha256 {sha}",
+                            blobs.describe()
+                        )));
+                    }
+                    let to = tmp.join(file);
+                    write_synced(&to, &bytes)?;
+                    bytes_total += bytes.len() as u64;
+                }
+                fsync_dir(&tmp)?;
+                Ok(bytes_total)
+            })();
+            let bytes_total = match fetched {
+                Ok(n) => n,
+                Err(e) => {
+                    let _ = std::fs::remove_dir_all(&tmp);
+                    return Err(e);
+                }
+            };
+            if let Err(e) = std::fs::rename(&tmp, &dest) {
+                let _ = std::fs::remove_dir_all(&tmp);
+                // Another fetch of the same version got there first.
+                if !dest.is_dir() {
+                    return Err(io(format!("renaming into {}", dest.display()))(e));
+                }
+            }
+            fsync_dir(&models_dir)?;
+            tracing::info!(%version, bytes = bytes_total, ms = started.elapsed().as_millis() as u64,
+                "fetched a model version's files from the bucket");
+            Ok(dest)
+        })
+        .await
+    }
+
+    /// With blobs in a bucket: puts the files of every version whose directory is on this
+    /// server into the bucket when they are not there yet (versions registered while the
+    /// blobs were in a directory, or before files were recorded), so that replicas on other
+    /// machines can fetch them. Returns how many versions were published. Without a bucket
+    /// it does nothing.
+    pub async fn publish_local_versions(&self) -> Result<usize, RegistryError> {
+        if !self.store.blobs().is_bucket() {
+            return Ok(0);
+        }
+        let mut published = 0;
+        for v in self.store.list_model_versions().await? {
+            let dir = self.version_dir(&v);
+            if !dir.is_dir() {
+                continue;
+            }
+            let (blobs, recorded) = (self.store.blobs().clone(), v.files.clone());
+            let files = blocking(move || {
+                let files = read_files(&dir)?;
+                let missing = files.values().any(|(sha, _)| !blobs.contains(sha));
+                if missing {
+                    put_files(&blobs, &files)?;
+                }
+                let files: std::collections::BTreeMap<String, String> =
+                    files.into_iter().map(|(f, (sha, _))| (f, sha)).collect();
+                Ok((missing || recorded.is_none()).then_some(files))
+            })
+            .await?;
+            if let Some(files) = files {
+                if v.files.as_ref().is_none_or(|r| *r == files) {
+                    self.store.set_model_files(v.id, &files).await?;
+                    published += 1;
+                } else {
+                    tracing::warn!(version = %v.version, "the version's directory differs from its recorded files; left as recorded");
+                }
+            }
+        }
+        if published > 0 {
+            tracing::info!(
+                versions = published,
+                "put the files of this server's model versions into the bucket"
+            );
+        }
+        Ok(published)
     }
 
     async fn load(&self, dir: PathBuf, version: String) -> Result<LoadedModel, RegistryError> {
@@ -139,7 +310,7 @@ impl Registry {
             .map_err(RegistryError::Invalid)
     }
 
-    /// Removes the staging directories (`.incoming-*`, `.upload-*`) a killed process left in
+    /// Removes the staging directories (`.incoming-*`, `.upload-*`, `.fetch-*`) a killed process left in
     /// the models directory: no version points at them. Returns how many were removed.
     pub fn sweep_leftovers(&self) -> usize {
         let Ok(entries) = std::fs::read_dir(&self.models_dir) else {
@@ -148,7 +319,9 @@ impl Registry {
         let mut removed = 0;
         for e in entries.flatten() {
             let name = e.file_name().to_string_lossy().into_owned();
-            if (name.starts_with(".incoming-") || name.starts_with(".upload-"))
+            if (name.starts_with(".incoming-")
+                || name.starts_with(".upload-")
+                || name.starts_with(".fetch-"))
                 && std::fs::remove_dir_all(e.path()).is_ok()
             {
                 tracing::info!(dir = %name, "removed a model staging directory left by an earlier process");
@@ -168,7 +341,8 @@ impl Registry {
     ) -> Result<(ModelVersion, LoadedModel), RegistryError> {
         // File work (hashing, copying, fsync) runs on the blocking pool, not on a tokio worker.
         let (src, models_dir) = (src.to_path_buf(), self.models_dir.clone());
-        let (config, sha, name, tmp) = blocking(move || {
+        let blobs = self.store.blobs().clone();
+        let (config, sha, name, tmp, files) = blocking(move || {
             for f in REQUIRED_FILES {
                 if !src.join(f).is_file() {
                     return Err(RegistryError::Invalid(format!(
@@ -203,11 +377,22 @@ impl Registry {
                 }
                 fsync_dir(&tmp)
             })();
-            if let Err(e) = copied {
-                let _ = std::fs::remove_dir_all(&tmp);
-                return Err(e);
+            // With blobs in a bucket, the files go there too before any row names them:
+            // another server without this directory fetches them (Registry::local_dir).
+            let published = copied.and_then(|()| {
+                let files = read_files(&tmp)?;
+                if blobs.is_bucket() {
+                    put_files(&blobs, &files)?;
+                }
+                Ok(files.into_iter().map(|(f, (sha, _))| (f, sha)).collect())
+            });
+            match published {
+                Ok(files) => Ok((config, sha, name, tmp, files)),
+                Err(e) => {
+                    let _ = std::fs::remove_dir_all(&tmp);
+                    Err(e)
+                }
             }
-            Ok((config, sha, name, tmp))
         })
         .await?;
         let dest = self.models_dir.join(&name);
@@ -248,6 +433,7 @@ impl Registry {
                         data: reg.data,
                         metrics,
                         onnx_sha256: sha,
+                        files,
                     })
                     .await?,
             )
@@ -296,7 +482,9 @@ impl Registry {
         {
             return Ok(None);
         }
-        let loaded = self.load(self.version_dir(&v), v.version.clone()).await?;
+        let loaded = self
+            .load(self.local_dir(&v).await?, v.version.clone())
+            .await?;
         self.engine.swap(Arc::new(loaded));
         Ok(Some(v.version))
     }
@@ -337,7 +525,9 @@ impl Registry {
             .get_model_version(id)
             .await?
             .ok_or_else(|| RegistryError::NotFound(version_name(id)))?;
-        let loaded = self.load(self.version_dir(&v), v.version.clone()).await?;
+        let loaded = self
+            .load(self.local_dir(&v).await?, v.version.clone())
+            .await?;
         self.activate_loaded(id, loaded).await?;
         Ok(ModelVersion { active: true, ..v })
     }
@@ -356,9 +546,7 @@ impl Registry {
                 .list_model_versions()
                 .await?
                 .into_iter()
-                .find(|v| {
-                    v.onnx_sha256 == sha && v.config == config && self.version_dir(v).is_dir()
-                });
+                .find(|v| v.onnx_sha256 == sha && v.config == config && self.available(v));
             match existing {
                 Some(v) => {
                     self.activate(v.id).await?;
@@ -415,4 +603,167 @@ fn read_config(dir: &Path) -> Result<serde_json::Value, RegistryError> {
     net.validate()
         .map_err(|e| RegistryError::Invalid(format!("config.json: {e}")))?;
     serde_json::from_str(&text).map_err(|e| RegistryError::Invalid(format!("config.json: {e}")))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::store::testing::{fresh_postgres_database, fresh_s3_prefix, postgres_server};
+
+    fn registry(store: &Store, data: &Path) -> Registry {
+        Registry::new(
+            store.clone(),
+            Engine::start(4, Duration::from_secs(30)),
+            data,
+            RuntimeOptions { threads: 1 },
+            ProposalOptions::default(),
+        )
+    }
+
+    fn registration() -> Registration {
+        Registration {
+            source: ModelSource::Upload,
+            parent_id: None,
+            interactions_seen: None,
+            data: None,
+            metrics: serde_json::json!({}),
+        }
+    }
+
+    fn untrained(dir: &Path, seed: u64) {
+        let config = commonfate_model::config::NetConfig {
+            scales: vec![1.0],
+            ..commonfate_model::config::NetConfig::tiny()
+        };
+        commonfate_model::train::write_untrained(dir, &config, seed).unwrap();
+    }
+
+    /// Two servers on one database and one bucket, each with its own data directory, as on
+    /// two machines.
+    async fn two_machines(dir: &Path) -> Option<(Store, Store)> {
+        let blobs = fresh_s3_prefix()?;
+        let url = match postgres_server() {
+            Some(server) => fresh_postgres_database(&server).await,
+            // One SQLite file stands in for the shared database.
+            None => format!("sqlite://{}", dir.join("shared.sqlite").display()),
+        };
+        let a = Store::connect_with_blobs(Some(&url), Some(&blobs), &dir.join("a"))
+            .await
+            .unwrap();
+        let b = Store::connect_with_blobs(Some(&url), Some(&blobs), &dir.join("b"))
+            .await
+            .unwrap();
+        Some((a, b))
+    }
+
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn a_version_registered_on_one_machine_is_fetched_and_served_on_another() {
+        let dir = tempfile::tempdir().unwrap();
+        let Some((a, b)) = two_machines(dir.path()).await else {
+            eprintln!(
+                "COMMONFATE_TEST_S3_URL is not set: the model-files-in-the-bucket test is skipped"
+            );
+            return;
+        };
+        let src = dir.path().join("src");
+        untrained(&src, 3);
+        let (ra, rb) = (
+            registry(&a, &dir.path().join("a")),
+            registry(&b, &dir.path().join("b")),
+        );
+        let (v, loaded) = ra.register_dir(&src, registration()).await.unwrap();
+        ra.activate_loaded(v.id, loaded).await.unwrap();
+        let files = v.files.clone().unwrap();
+        assert!(
+            files.contains_key("trunk.onnx") && files.contains_key("weights.bpk"),
+            "{files:?}"
+        );
+        assert!(!rb.version_dir(&v).exists());
+        assert!(rb.available(&v));
+        // The other machine follows the activation: it fetches the files and serves them.
+        assert_eq!(rb.sync_active(None).await.unwrap(), Some(v.version.clone()));
+        assert_eq!(rb.engine().active_version(), Some(v.version.clone()));
+        let fetched = rb.version_dir(&v);
+        for (f, sha) in &files {
+            let bytes = std::fs::read(fetched.join(f)).unwrap();
+            assert_eq!(&crate::store::sha256_hex(&bytes), sha, "{f}");
+            assert_eq!(bytes, std::fs::read(src.join(f)).unwrap(), "{f}");
+        }
+        assert_eq!(onnx_sha256(&fetched).unwrap(), v.onnx_sha256);
+
+        // A file that does not match its sha256 is refused and nothing is left behind.
+        let (v2, _) = ra
+            .register_dir(
+                &{
+                    let s = dir.path().join("src2");
+                    untrained(&s, 4);
+                    s
+                },
+                registration(),
+            )
+            .await
+            .unwrap();
+        let trunk = v2.files.as_ref().unwrap()["trunk.onnx"].clone();
+        let blobs = b.blobs().clone();
+        let t = trunk.clone();
+        tokio::task::spawn_blocking(move || blobs.put_many(&[(t.as_str(), b"not a graph")]))
+            .await
+            .unwrap()
+            .unwrap();
+        let err = rb.activate(v2.id).await.unwrap_err();
+        assert!(
+            err.to_string().contains("does not match its sha256"),
+            "{err}"
+        );
+        assert!(!rb.version_dir(&v2).exists());
+        let left: Vec<_> = std::fs::read_dir(dir.path().join("b/models"))
+            .unwrap()
+            .map(|e| e.unwrap().file_name())
+            .collect();
+        assert_eq!(left.len(), 1, "only the fetched v1: {left:?}");
+        assert_eq!(rb.engine().active_version(), Some(v.version.clone()));
+    }
+
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn versions_registered_with_a_blob_directory_are_put_into_the_bucket_later() {
+        let dir = tempfile::tempdir().unwrap();
+        let Some(blobs) = fresh_s3_prefix() else {
+            return;
+        };
+        let db = format!("sqlite://{}", dir.path().join("shared.sqlite").display());
+        // First the server keeps its blobs in DATA/blobs: the files are recorded, not shared.
+        let local = Store::connect(Some(&db), &dir.path().join("a"))
+            .await
+            .unwrap();
+        let src = dir.path().join("src");
+        untrained(&src, 5);
+        let ra = registry(&local, &dir.path().join("a"));
+        let (v, _) = ra.register_dir(&src, registration()).await.unwrap();
+        assert!(v.files.is_some());
+        assert_eq!(
+            ra.publish_local_versions().await.unwrap(),
+            0,
+            "no bucket, nothing to do"
+        );
+        let elsewhere = Store::connect_with_blobs(Some(&db), Some(&blobs), &dir.path().join("b"))
+            .await
+            .unwrap();
+        let rb = registry(&elsewhere, &dir.path().join("b"));
+        let v = elsewhere.get_model_version(v.id).await.unwrap().unwrap();
+        let err = rb.activate(v.id).await.unwrap_err();
+        assert!(err.to_string().contains("is missing from"), "{err}");
+        // The same server, now with the bucket, publishes what only its directory holds.
+        let bucketed = Store::connect_with_blobs(Some(&db), Some(&blobs), &dir.path().join("a"))
+            .await
+            .unwrap();
+        let ra = registry(&bucketed, &dir.path().join("a"));
+        assert_eq!(ra.publish_local_versions().await.unwrap(), 1);
+        assert_eq!(
+            ra.publish_local_versions().await.unwrap(),
+            0,
+            "already there"
+        );
+        rb.activate(v.id).await.unwrap();
+        assert_eq!(rb.engine().active_version(), Some(v.version.clone()));
+    }
 }

@@ -231,10 +231,18 @@ impl Scheduler {
         rows.extend(backgrounds);
         let seen = self.store.labelled_interactions_upto(upto).await?;
         let active = self.store.active_model_version().await?;
-        let init_dir = active
-            .as_ref()
-            .map(|v| self.registry.version_dir(v))
-            .filter(|d| d.join(files::WEIGHTS).is_file());
+        let init_dir = match &active {
+            // A version another replica trained is fetched from the bucket first.
+            Some(v) => match self.registry.local_dir(v).await {
+                Ok(d) => Some(d),
+                Err(e) => {
+                    tracing::warn!(version = %v.version, error = %e, "the active version's files are not here: training from scratch");
+                    None
+                }
+            },
+            None => None,
+        }
+        .filter(|d| d.join(files::WEIGHTS).is_file());
         let parent_id = init_dir.as_ref().and(active.as_ref()).map(|v| v.id);
         let steps = self.config.train_steps;
         let loss = self.config.train_loss.clone();
@@ -389,11 +397,10 @@ impl Scheduler {
                 self.config.tract_threads.max(1),
             );
             let new_dir = out.clone();
-            let old_dir = self
-                .store
-                .active_model_version()
-                .await?
-                .map(|v| self.registry.version_dir(&v));
+            let old_dir = match self.store.active_model_version().await? {
+                Some(v) => Some(self.registry.local_dir(&v).await?),
+                None => None,
+            };
             let (new_ap, old_ap) = tokio::task::spawn_blocking(move || -> anyhow::Result<_> {
                 let new = ap50(&validate_model(&new_dir, &coco, limit, threads)?);
                 let old = match old_dir {

@@ -131,6 +131,16 @@ impl Application {
                 leadership.clone(),
             ));
         }
+        if store.blobs().is_bucket() {
+            // Versions whose files are only in this server's directory (registered while the
+            // blobs were in a directory) go into the bucket, for replicas on other machines.
+            let registry = self.state.registry.clone();
+            background.push(tokio::spawn(async move {
+                if let Err(e) = registry.publish_local_versions().await {
+                    tracing::error!(error = %e, "putting this server's model versions into the bucket failed");
+                }
+            }));
+        }
         if store.backend() == crate::store::Backend::Postgres {
             // Serve what another server on the database activates.
             background.push(

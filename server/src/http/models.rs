@@ -107,7 +107,7 @@ pub async fn get_onnx(
         }
     };
     let v = find_version(&state, &id).await?;
-    let path = state.registry.version_dir(&v).join(file);
+    let path = state.registry.local_dir(&v).await?.join(file);
     let bytes = tokio::fs::read(&path)
         .await
         .map_err(|e| ApiError::Internal(anyhow::anyhow!("reading {}: {e}", path.display())))?;

@@ -185,6 +185,12 @@ impl BlobStore {
         }
     }
 
+    /// Whether the blobs are in a bucket (shared by every server on it) rather than a
+    /// directory.
+    pub fn is_bucket(&self) -> bool {
+        matches!(self.inner, Inner::Bucket { .. })
+    }
+
     /// Where the blobs are: the directory or `s3://bucket/prefix`.
     pub fn describe(&self) -> String {
         match &self.inner {

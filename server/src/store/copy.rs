@@ -113,6 +113,7 @@ const TABLES: &[Table] = &[
             ("data_json", Text),
             ("metrics_json", Text),
             ("onnx_sha256", Text),
+            ("files_json", Text),
         ],
         page_by: Some("id"),
         order_by: "id",
@@ -344,6 +345,7 @@ mod tests {
             data: None,
             metrics: serde_json::json!({"ap": 0.5}),
             onnx_sha256: "x".into(),
+            files: [("config.json".to_string(), "y".to_string())].into(),
         };
         let v1 = src.insert_model_version(&version("a", None)).await.unwrap();
         let v2 = src

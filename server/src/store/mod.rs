@@ -193,6 +193,13 @@ impl Store {
             None => sqlite_url(&data_dir.join("commonfate.sqlite"))?,
         };
         let backend = Backend::of_url(&url)?;
+        // A SQLite file named by URL is created when missing, like the embedded default.
+        let url = if backend == Backend::Sqlite && !url.contains("mode=") {
+            let sep = if url.contains('?') { '&' } else { '?' };
+            format!("{url}{sep}mode=rwc")
+        } else {
+            url
+        };
         let pool = match backend {
             Backend::Sqlite => {
                 AnyPoolOptions::new()

@@ -4,6 +4,8 @@
 //! are durable and the model has loaded and passed the probe, so every row names a model
 //! that can be served.
 
+use std::collections::BTreeMap;
+
 use serde::Serialize;
 use sqlx::Row;
 use sqlx::any::AnyRow;
@@ -75,6 +77,8 @@ pub struct NewModelVersion {
     pub metrics: serde_json::Value,
     /// sha256 over both ONNX files.
     pub onnx_sha256: String,
+    /// sha256 of each file of the version's directory.
+    pub files: BTreeMap<String, String>,
 }
 
 /// A stored model version.
@@ -105,6 +109,10 @@ pub struct ModelVersion {
     pub metrics: serde_json::Value,
     /// sha256 over trunk.onnx then mask.onnx.
     pub onnx_sha256: String,
+    /// sha256 of each file of its directory (absent for versions registered before files
+    /// were recorded). With blobs in a bucket each is a blob of that name there.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub files: Option<BTreeMap<String, String>>,
     /// Whether it is the version being served.
     pub active: bool,
 }
@@ -213,7 +221,7 @@ fn opt_json_col(row: &AnyRow, col: &str) -> Result<Option<serde_json::Value>, St
 }
 
 const VERSION_COLUMNS: &str = "m.id, m.source, m.parent_id, m.created_at_ms, m.dir, m.config_json, \
-     m.interactions_seen, m.data_json, m.metrics_json, m.onnx_sha256, \
+     m.interactions_seen, m.data_json, m.metrics_json, m.onnx_sha256, m.files_json, \
      CASE WHEN a.version_id IS NULL THEN 0 ELSE 1 END AS active";
 
 fn version_from_row(row: &AnyRow) -> Result<ModelVersion, StoreError> {
@@ -232,6 +240,10 @@ fn version_from_row(row: &AnyRow) -> Result<ModelVersion, StoreError> {
         data: opt_json_col(row, "data_json")?,
         metrics: json_col(row, "metrics_json")?,
         onnx_sha256: row.try_get("onnx_sha256")?,
+        files: opt_json_col(row, "files_json")?
+            .map(serde_json::from_value)
+            .transpose()
+            .map_err(|e| StoreError::Corrupt(format!("files_json: {e}")))?,
         active: row.try_get::<i64, _>("active")? != 0,
     })
 }
@@ -266,8 +278,8 @@ impl Store {
         let _guard = self.write_guard().await;
         let id: i64 = sqlx::query_scalar(
             "INSERT INTO model_versions (source, parent_id, created_at_ms, dir, config_json, \
-             interactions_seen, data_json, metrics_json, onnx_sha256) \
-             VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9) RETURNING id",
+             interactions_seen, data_json, metrics_json, onnx_sha256, files_json) \
+             VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10) RETURNING id",
         )
         .bind(v.source.as_str())
         .bind(v.parent_id)
@@ -278,9 +290,26 @@ impl Store {
         .bind(v.data.as_ref().map(|d| d.to_string()))
         .bind(v.metrics.to_string())
         .bind(&v.onnx_sha256)
+        .bind(serde_json::to_string(&v.files).map_err(|e| StoreError::Corrupt(e.to_string()))?)
         .fetch_one(&self.pool)
         .await?;
         Ok(id)
+    }
+
+    /// Records the files of a version registered before they were recorded.
+    pub async fn set_model_files(
+        &self,
+        id: i64,
+        files: &BTreeMap<String, String>,
+    ) -> Result<(), StoreError> {
+        let _guard = self.write_guard().await;
+        let json = serde_json::to_string(files).map_err(|e| StoreError::Corrupt(e.to_string()))?;
+        sqlx::query("UPDATE model_versions SET files_json = $1 WHERE id = $2")
+            .bind(json)
+            .bind(id)
+            .execute(&self.pool)
+            .await?;
+        Ok(())
     }
 
     /// All model versions, newest first.
@@ -491,6 +520,7 @@ mod tests {
             data: Some(serde_json::json!({"examples": 3})),
             metrics: serde_json::json!({"val_ap": 0.25}),
             onnx_sha256: format!("sha-{dir}"),
+            files: BTreeMap::from([("trunk.onnx".to_string(), format!("sha-{dir}"))]),
         }
     }
 
@@ -529,6 +559,12 @@ mod tests {
                 got.metrics,
                 serde_json::json!({"val_ap": 0.25, "test_ap": 0.5})
             );
+            assert_eq!(got.files, Some(version("d2", None).files));
+            s.set_model_files(v2, &BTreeMap::from([("a".into(), "b".into())]))
+                .await
+                .unwrap();
+            let got = s.get_model_version(v2).await.unwrap().unwrap();
+            assert_eq!(got.files, Some(BTreeMap::from([("a".into(), "b".into())])));
             assert!(
                 s.merge_model_metrics(999, &serde_json::json!({}))
                     .await
