@@ -9,6 +9,7 @@ mod demo;
 mod experiments;
 mod harness;
 mod progress;
+mod pull;
 mod rearrange;
 mod report;
 
@@ -36,8 +37,10 @@ enum Command {
     /// `bench experiments`, `bench curve`.
     #[command(subcommand)]
     Bench(bench::BenchCommand),
-    /// Train the segmentation network on COCO directories and write a model directory.
-    Train(commonfate_model::train_cli::TrainArgs),
+    /// Train the segmentation network on COCO directories, or on a server's labelled
+    /// examples (--from-server, pulled over HTTP; --push uploads the result), and write a
+    /// model directory.
+    Train(TrainCommand),
     /// Run a robot worker (sim or HTTP robot bridge): segment, pick, place, spool, upload.
     Work(commonfate_worker::cli_work::WorkArgs),
     /// The simulated tabletop: COCO benchmark sets, preview sheet, pick error-mode mix.
@@ -47,6 +50,15 @@ enum Command {
     /// The downstream task: move objects (sim robot) until the table looks like a target
     /// image, with the learned segmentation, ground-truth masks and bottom-up proposals.
     Rearrange(rearrange::RearrangeArgs),
+}
+
+/// `commonfate train`: the training options, and where the data comes from.
+#[derive(Debug, clap::Args)]
+struct TrainCommand {
+    #[command(flatten)]
+    train: commonfate_model::train_cli::TrainArgs,
+    #[command(flatten)]
+    pull: pull::PullArgs,
 }
 
 fn main() -> anyhow::Result<()> {
@@ -76,7 +88,7 @@ fn main() -> anyhow::Result<()> {
         Command::Export(args) => commonfate_server::cli::export(args),
         Command::MigrateStore(args) => commonfate_server::cli::migrate_store(args),
         Command::Bench(cmd) => bench::run(cmd),
-        Command::Train(args) => commonfate_model::train_cli::run(args),
+        Command::Train(args) => pull::train(args.pull, args.train),
         Command::Work(args) => commonfate_worker::cli_work::run(args),
         Command::Sim(args) => commonfate_sim::cli::run(args),
         Command::Eval(args) => commonfate_model::eval_cli::run(args),

@@ -1170,6 +1170,7 @@ pub mod synthetic {
                 camera: None,
                 split: None,
                 negative_windows: Vec::new(),
+                sha256: None,
             });
             for m in &masks {
                 ds.annotations

@@ -767,6 +767,7 @@ mod tests {
             camera: None,
             split: None,
             negative_windows: Vec::new(),
+            sha256: None,
         });
         for (i, m) in gts.iter().enumerate() {
             ds.annotations

@@ -45,8 +45,9 @@ pub enum OptimizerArg {
 /// Train the segmentation network on a COCO directory.
 #[derive(Debug, Clone, Args)]
 pub struct TrainArgs {
-    /// COCO directory (annotations.json + images/); repeat to train on several.
-    #[arg(long, env = "COMMONFATE_TRAIN_COCO", required = true)]
+    /// COCO directory (annotations.json + images/); repeat to train on several. Required
+    /// unless --from-server gives the data.
+    #[arg(long, env = "COMMONFATE_TRAIN_COCO")]
     pub coco: Vec<PathBuf>,
     /// Model directory to write.
     #[arg(long)]
@@ -268,7 +269,7 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
             Some(prev) => crate::data::TrainSet::merge(prev, s),
         });
     }
-    let set = set.context("no --coco directory given")?;
+    let set = set.context("no training data: give --coco DIR (or --from-server URL)")?;
     let info = set.info();
     eprintln!(
         "training {} ({} images, {} objects), preset {}, loss {:?}, {} steps of {}{}, on {}",

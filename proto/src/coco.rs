@@ -99,6 +99,10 @@ pub struct CocoImage {
     /// place and scale; the rest of the image stays unlabelled.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub negative_windows: Vec<BackgroundWindow>,
+    /// sha256 of the image file's bytes, lowercase hex (commonfate extra): a client that
+    /// downloads the image checks it against this.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub sha256: Option<String>,
 }
 
 /// A window labelled background: its centre in image pixels and the extent (max of width
@@ -261,6 +265,14 @@ impl CocoDataset {
                     img.id
                 )));
             }
+            if let Some(sha) = &img.sha256
+                && !(sha.len() == 64 && sha.bytes().all(|b| matches!(b, b'0'..=b'9' | b'a'..=b'f')))
+            {
+                return Err(CocoError::Invalid(format!(
+                    "image {}: sha256 {sha:?} is not 64 lowercase hex digits",
+                    img.id
+                )));
+            }
         }
         let cats: HashSet<u32> = self.categories.iter().map(|c| c.id).collect();
         if cats.len() != self.categories.len() {
@@ -398,6 +410,7 @@ mod tests {
             camera: Some(0),
             split: Some("test".into()),
             negative_windows: Vec::new(),
+            sha256: None,
         });
         ds.images.push(CocoImage {
             id: 2,
@@ -409,6 +422,7 @@ mod tests {
             camera: None,
             split: None,
             negative_windows: Vec::new(),
+            sha256: None,
         });
         let m = Mask::from_fn(6, 4, |x, y| x < 2 && y > 0);
         let mut a = CocoAnnotation::from_mask(1, 1, &m);
@@ -482,6 +496,11 @@ mod tests {
         let mut ds = sample();
         ds.images[1].id = 1;
         assert!(ds.validate().is_err());
+        let mut ds = sample();
+        ds.images[0].sha256 = Some("ABC".into());
+        assert!(matches!(ds.validate(), Err(CocoError::Invalid(_))));
+        ds.images[0].sha256 = Some("0f".repeat(32));
+        ds.validate().unwrap();
     }
 
     #[test]

@@ -344,6 +344,7 @@ pub fn write_dataset(
                         camera: Some(smp.camera as u32),
                         split: Some(spec.split_name()),
                         negative_windows: Vec::new(),
+                        sha256: None,
                     };
                     slots.lock().expect("lock poisoned; this is a bug")[i] = Some((img, smp.masks));
                     progress();

@@ -140,6 +140,7 @@ pub fn record_passive(
             camera: Some(cam as u32),
             split: Some("passive".into()),
             negative_windows: Vec::new(),
+            sha256: None,
         };
         let mut n = 0;
         for comp in motion.components(true) {

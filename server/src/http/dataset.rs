@@ -111,6 +111,7 @@ pub fn build_dataset(
             camera: Some(r.label.camera),
             split: None,
             negative_windows: r.negative_window.into_iter().collect(),
+            sha256: Some(r.image_sha256.clone()),
         });
         if r.label.outcome == Outcome::Positive
             && let (Some(rle), Some(bbox)) = (&r.label.rle, r.label.bbox)
