@@ -74,6 +74,7 @@ pub struct Scheduler {
     registry: Registry,
     config: Arc<ServerConfig>,
     busy: Arc<AtomicBool>,
+    leadership: crate::leadership::Leadership,
 }
 
 /// What one [`Scheduler::step`] did.
@@ -148,14 +149,28 @@ fn ap50(r: &EvalReport) -> f64 {
 }
 
 impl Scheduler {
-    /// A scheduler over the server's store and registry.
-    pub fn new(store: Store, registry: Registry, config: Arc<ServerConfig>) -> Scheduler {
+    /// A scheduler over the server's store and registry, training while this server holds
+    /// the training lease (`leadership`; on SQLite it always does).
+    pub fn new(
+        store: Store,
+        registry: Registry,
+        config: Arc<ServerConfig>,
+        leadership: crate::leadership::Leadership,
+    ) -> Scheduler {
         Scheduler {
             store,
             registry,
             config,
             busy: Arc::new(AtomicBool::new(false)),
+            leadership,
         }
+    }
+
+    /// Whether this server may start or finish a run: on PostgreSQL only the holder of the
+    /// training lease may (as of its last renewal, at most a third of the lease's duration
+    /// ago).
+    fn leads(&self) -> bool {
+        self.store.backend() == crate::store::Backend::Sqlite || self.leadership.held()
     }
 
     /// Whether a run is in progress.
@@ -165,17 +180,16 @@ impl Scheduler {
 
     /// Runs the loop in the background: checks whether a run is due after every stored
     /// interaction (`ingested` is notified by the upload handler) and at least every `poll`,
-    /// while this server holds the training lease (`leadership`).
+    /// while this server holds the training lease.
     pub fn spawn(
         self,
         ingested: Arc<tokio::sync::Notify>,
         poll: Duration,
-        leadership: crate::leadership::Leadership,
     ) -> tokio::task::JoinHandle<()> {
         tokio::spawn(async move {
             loop {
                 let _ = tokio::time::timeout(poll, ingested.notified()).await;
-                if !leadership.held() {
+                if !self.leads() {
                     continue;
                 }
                 match self.step().await {
@@ -421,6 +435,13 @@ impl Scheduler {
                     self.config.max_ap_drop
                 ));
             }
+        }
+        // A server that lost the lease while it trained (a network partition, a pause longer
+        // than the lease) registers nothing: another server trains now.
+        if !self.leads() {
+            anyhow::bail!(
+                "this server lost the training lease during the run; its model is not registered"
+            );
         }
         let (version, loaded) = self
             .registry

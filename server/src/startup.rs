@@ -74,6 +74,7 @@ impl Application {
             state.store.clone(),
             state.registry.clone(),
             state.config.clone(),
+            state.leadership.clone(),
         );
         if !state.auth.enabled() {
             tracing::warn!("no worker or admin tokens configured: authentication is OFF");
@@ -128,7 +129,6 @@ impl Application {
             background.push(self.scheduler.clone().spawn(
                 self.state.ingested.clone(),
                 std::time::Duration::from_secs(5),
-                leadership.clone(),
             ));
         }
         if store.blobs().is_bucket() {

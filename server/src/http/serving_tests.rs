@@ -680,6 +680,7 @@ fn scheduler(app: &TestApp) -> crate::scheduler::Scheduler {
         app.state.store.clone(),
         app.state.registry.clone(),
         app.state.config.clone(),
+        app.state.leadership.clone(),
     )
 }
 
@@ -749,6 +750,49 @@ async fn scheduler_trains_from_scratch_then_fine_tunes_and_swaps() {
         app.get("/training?limit=0").await.0,
         StatusCode::BAD_REQUEST
     );
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_server_without_the_training_lease_registers_no_version() {
+    use crate::scheduler::StepOutcome;
+    use crate::store::RunState;
+    let Some(app) = TestApp::on_postgres(fast_training).await else {
+        eprintln!("COMMONFATE_TEST_POSTGRES_URL is not set: the lease fence test is skipped");
+        return;
+    };
+    upload_synth(&app, 1..4).await;
+    // Another server holds the lease, as after this one lost it mid-run.
+    let ttl = std::time::Duration::from_secs(60);
+    assert!(
+        app.state
+            .store
+            .acquire_lease("training", "elsewhere", ttl)
+            .await
+            .unwrap()
+    );
+    assert!(!app.state.leadership.renew(&app.state.store).await);
+    let StepOutcome::Ran { state, version, .. } = scheduler(&app).step().await.unwrap() else {
+        panic!("a run was due")
+    };
+    assert_eq!((state, version), (RunState::Failed, None));
+    let (_, b, _) = app.get("/training").await;
+    let t: Value = serde_json::from_slice(&b).unwrap();
+    assert!(
+        t["runs"][0]["message"]
+            .as_str()
+            .unwrap()
+            .contains("lost the training lease"),
+        "{t}"
+    );
+    assert!(
+        app.state
+            .store
+            .list_model_versions()
+            .await
+            .unwrap()
+            .is_empty()
+    );
+    assert_eq!(app.state.engine.active_version(), None);
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

@@ -37,6 +37,21 @@ impl TestApp {
         }
     }
 
+    /// The same on a fresh PostgreSQL database, when the tests have a server
+    /// (`COMMONFATE_TEST_POSTGRES_URL`).
+    pub(crate) async fn on_postgres(tweak: impl FnOnce(&mut ServerConfig)) -> Option<TestApp> {
+        let server = crate::store::testing::postgres_server()?;
+        let url = crate::store::testing::fresh_postgres_database(&server).await;
+        let dir = tempfile::tempdir().unwrap();
+        let mut cfg = ServerConfig::defaults(dir.path());
+        tweak(&mut cfg);
+        let store = Store::connect(Some(&url), dir.path()).await.unwrap();
+        Some(TestApp {
+            state: AppState::new(store, cfg, LabelConfig::default()),
+            _dir: dir,
+        })
+    }
+
     pub(crate) fn router(&self) -> Router {
         router(self.state.clone())
     }
