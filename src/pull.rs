@@ -107,10 +107,48 @@ fn existing(images: &Path, sha: &str) -> Option<String> {
         .find(|n| images.join(n).is_file())
 }
 
-fn authorized(req: reqwest::RequestBuilder, token: Option<&str>) -> reqwest::RequestBuilder {
-    match token {
-        Some(t) => req.bearer_auth(t),
-        None => req,
+/// A commonfate server as this client reaches it. Cheap to clone.
+#[derive(Debug, Clone)]
+pub struct Remote {
+    client: reqwest::Client,
+    /// The base URL, without a trailing `/`.
+    base: String,
+    token: Option<String>,
+}
+
+impl Remote {
+    /// The server at `url` (checked by [`base_url`]), with a bearer token when given.
+    pub fn new(url: &str, token: Option<String>) -> anyhow::Result<Remote> {
+        let client = reqwest::Client::builder()
+            .connect_timeout(Duration::from_secs(10))
+            .timeout(Duration::from_secs(600))
+            .build()
+            .context("building the HTTP client")?;
+        Ok(Remote {
+            client,
+            base: base_url(url)?,
+            token,
+        })
+    }
+
+    /// The base URL.
+    pub fn base(&self) -> &str {
+        &self.base
+    }
+
+    fn authorized(&self, req: reqwest::RequestBuilder) -> reqwest::RequestBuilder {
+        match &self.token {
+            Some(t) => req.bearer_auth(t),
+            None => req,
+        }
+    }
+
+    fn get(&self, url: &str) -> reqwest::RequestBuilder {
+        self.authorized(self.client.get(url))
+    }
+
+    fn post(&self, url: &str) -> reqwest::RequestBuilder {
+        self.authorized(self.client.post(url))
     }
 }
 
@@ -129,18 +167,13 @@ async fn refusal(what: &str, resp: reqwest::Response) -> anyhow::Error {
 /// Attempts per image before the pull gives up (network errors, 5xx, 429, a wrong sha256).
 const ATTEMPTS: u32 = 4;
 
-async fn download(
-    client: &reqwest::Client,
-    url: &str,
-    token: Option<&str>,
-    sha: &str,
-) -> anyhow::Result<Vec<u8>> {
+async fn download(remote: &Remote, url: &str, sha: &str) -> anyhow::Result<Vec<u8>> {
     let mut last = None;
     for attempt in 0..ATTEMPTS {
         if attempt > 0 {
             tokio::time::sleep(Duration::from_millis(250 << attempt)).await;
         }
-        let resp = match authorized(client.get(url), token).send().await {
+        let resp = match remote.get(url).send().await {
             Ok(r) => r,
             Err(e) => {
                 last = Some(anyhow::Error::new(e).context(format!("GET {url}")));
@@ -186,17 +219,17 @@ fn write_image(images: &Path, sha: &str, bytes: &[u8]) -> anyhow::Result<String>
     Ok(name)
 }
 
-/// Pulls the labelled dataset of the server at `base` into `dir` (see the module docs).
+/// Pulls the labelled dataset of `remote` into `dir` (see the module docs).
 pub async fn pull(
-    client: &reqwest::Client,
-    base: &str,
-    token: Option<&str>,
+    remote: &Remote,
     dir: &Path,
     concurrency: usize,
     bar: &ProgressBar,
 ) -> anyhow::Result<Pulled> {
+    let base = remote.base();
     let list = format!("{base}/dataset/coco?background_windows=true");
-    let resp = authorized(client.get(&list), token)
+    let resp = remote
+        .get(&list)
         .send()
         .await
         .with_context(|| format!("GET {list}"))?;
@@ -248,11 +281,11 @@ pub async fn pull(
     let semaphore = Arc::new(tokio::sync::Semaphore::new(concurrency.max(1)));
     let mut tasks = tokio::task::JoinSet::new();
     for (sha, url) in todo {
-        let (client, token, images) = (client.clone(), token.map(str::to_string), images.clone());
+        let (remote, images) = (remote.clone(), images.clone());
         let semaphore = semaphore.clone();
         tasks.spawn(async move {
             let _permit = semaphore.acquire_owned().await?;
-            let bytes = download(&client, &url, token.as_deref(), &sha).await?;
+            let bytes = download(&remote, &url, &sha).await?;
             let n = bytes.len() as u64;
             let name = tokio::task::spawn_blocking({
                 let sha = sha.clone();
@@ -311,13 +344,10 @@ pub async fn pull(
 /// upload, and with 401 or 403 when it may not. (A server refusing the real upload for its
 /// token closes the connection while the files are still being sent, which a client sees
 /// as a broken pipe rather than as the answer.)
-pub async fn check_push(
-    client: &reqwest::Client,
-    base: &str,
-    token: Option<&str>,
-) -> anyhow::Result<()> {
-    let url = format!("{base}/models");
-    let resp = authorized(client.post(&url), token)
+pub async fn check_push(remote: &Remote) -> anyhow::Result<()> {
+    let url = format!("{}/models", remote.base());
+    let resp = remote
+        .post(&url)
         .send()
         .await
         .with_context(|| format!("POST {url}"))?;
@@ -330,9 +360,7 @@ pub async fn check_push(
 /// Uploads the model directory `model` to the server (`POST /models`); returns the
 /// version it registered.
 pub async fn push(
-    client: &reqwest::Client,
-    base: &str,
-    token: Option<&str>,
+    remote: &Remote,
     model: &Path,
     activate: bool,
 ) -> anyhow::Result<serde_json::Value> {
@@ -351,8 +379,9 @@ pub async fn push(
             reqwest::multipart::Part::bytes(bytes).file_name(f.to_string()),
         );
     }
-    let url = format!("{base}/models?activate={activate}");
-    let resp = authorized(client.post(&url), token)
+    let url = format!("{}/models?activate={activate}", remote.base());
+    let resp = remote
+        .post(&url)
         .multipart(form)
         .send()
         .await
@@ -373,7 +402,8 @@ pub fn train(
     let Some(server) = pull_args.from_server.as_deref() else {
         return commonfate_model::train_cli::run(args);
     };
-    let base = base_url(server)?;
+    let remote = Remote::new(server, pull_args.token.clone())?;
+    let base = remote.base().to_string();
     let dir = pull_args.dataset_dir.clone().unwrap_or_else(|| {
         let mut name = args.out.as_os_str().to_os_string();
         name.push(".dataset");
@@ -388,12 +418,6 @@ pub fn train(
         .enable_all()
         .build()
         .context("starting the HTTP runtime")?;
-    let client = reqwest::Client::builder()
-        .connect_timeout(Duration::from_secs(10))
-        .timeout(Duration::from_secs(600))
-        .build()
-        .context("building the HTTP client")?;
-    let token = pull_args.token.as_deref();
     let bar = ProgressBar::new(0);
     bar.set_style(
         ProgressStyle::with_template(
@@ -402,12 +426,10 @@ pub fn train(
         .context("progress bar template")?,
     );
     if pull_args.push {
-        rt.block_on(check_push(&client, &base, token))?;
+        rt.block_on(check_push(&remote))?;
     }
     let pulled = rt.block_on(pull(
-        &client,
-        &base,
-        token,
+        &remote,
         &dir,
         usize::from(pull_args.pull_concurrency),
         &bar,
@@ -430,7 +452,7 @@ pub fn train(
     commonfate_model::train_cli::run(args)?;
     if pull_args.push {
         let v = rt
-            .block_on(push(&client, &base, token, &out, pull_args.activate))
+            .block_on(push(&remote, &out, pull_args.activate))
             .with_context(|| {
                 format!(
                     "the model is in {}, not on the server (upload it with POST /models, see docs/server.md)",
