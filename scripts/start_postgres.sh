@@ -7,9 +7,14 @@
 #   PGDIR    cluster directory (default: a new temporary directory)
 #   PGFSYNC  on (default) or off; off only for throwaway test servers
 #
-# Stop it with: pg_ctl -D "$PGDIR" stop  (the directory is printed on stderr).
+# Stop it with: pg_ctl -D "$PGDIR/data" stop  (the directory is printed on stderr), or
+# kill "$(head -1 "$PGDIR/data/postmaster.pid")".
 set -euo pipefail
 port="${PGPORT:-55432}"
+if (exec 3<>"/dev/tcp/127.0.0.1/$port") 2>/dev/null; then
+  echo "port $port on 127.0.0.1 is in use (a server left by an earlier run?): stop it, or set PGPORT" >&2
+  exit 1
+fi
 
 bindir=""
 for d in /usr/lib/postgresql/*/bin; do
@@ -42,7 +47,11 @@ echo commonfate >"$pwfile"
 "${as_owner[@]}" "$bindir/initdb" -D "$dir/data" -U commonfate --pwfile="$pwfile" \
   --auth=scram-sha-256 -E UTF8 >/dev/null
 rm -f "$pwfile"
-"${as_owner[@]}" "$bindir/pg_ctl" -D "$dir/data" -l "$dir/log" -w -o \
-  "-h 127.0.0.1 -p $port -k $dir -c fsync=${PGFSYNC:-on} -c max_connections=400" start >/dev/null
+if ! "${as_owner[@]}" "$bindir/pg_ctl" -D "$dir/data" -l "$dir/log" -w -o \
+  "-h 127.0.0.1 -p $port -k $dir -c fsync=${PGFSYNC:-on} -c max_connections=400" start >/dev/null; then
+  echo "PostgreSQL did not start; the end of its log ($dir/log):" >&2
+  tail -n 20 "$dir/log" >&2 || true
+  exit 1
+fi
 echo "PostgreSQL $("$bindir/postgres" --version | awk '{print $3}') on 127.0.0.1:$port, cluster $dir/data" >&2
 echo "postgres://commonfate:commonfate@127.0.0.1:$port/postgres"

@@ -8,10 +8,16 @@
 #   S3PORT     port to listen on (default 55500)
 #   S3BUCKET   bucket to create (default commonfate-test)
 #   S3VENV     virtualenv for moto (default /tmp/commonfate-moto)
+#
+# Stop it with: kill "$(cat "$S3VENV/server-$S3PORT.pid")".
 set -euo pipefail
 port="${S3PORT:-55500}"
 bucket="${S3BUCKET:-commonfate-test}"
 venv="${S3VENV:-/tmp/commonfate-moto}"
+if (exec 3<>"/dev/tcp/127.0.0.1/$port") 2>/dev/null; then
+  echo "port $port on 127.0.0.1 is in use (a server left by an earlier run?): stop it, or set S3PORT" >&2
+  exit 1
+fi
 
 if [ ! -x "$venv/bin/moto_server" ]; then
   echo "installing moto[server] from PyPI into $venv" >&2
@@ -20,6 +26,7 @@ if [ ! -x "$venv/bin/moto_server" ]; then
 fi
 log="$venv/server-$port.log"
 nohup "$venv/bin/moto_server" -H 127.0.0.1 -p "$port" >"$log" 2>&1 &
+echo $! >"$venv/server-$port.pid"
 for _ in $(seq 1 100); do
   if curl -s -o /dev/null "http://127.0.0.1:$port/"; then break; fi
   sleep 0.1
