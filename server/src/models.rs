@@ -274,6 +274,12 @@ impl Registry {
             }
             let (blobs, recorded) = (self.store.blobs().clone(), v.files.clone());
             let files = blocking(move || {
+                // Recorded and all in the bucket: nothing to read or put.
+                if let Some(r) = &recorded
+                    && r.values().all(|sha| blobs.contains(sha))
+                {
+                    return Ok(None);
+                }
                 let files = read_files(&dir)?;
                 let missing = files.values().any(|(sha, _)| !blobs.contains(sha));
                 if missing {
