@@ -56,6 +56,11 @@ pub struct DemoArgs {
     /// steps grow with the data).
     #[arg(long, default_value_t = 400)]
     pub train_steps: usize,
+    /// A retraining trains at least this many steps per interaction that arrived since the
+    /// last one (0 = always --train-steps): when the robots get ahead of the training, the
+    /// next run is longer, and every interaction is trained on about this many steps.
+    #[arg(long, default_value_t = 1.5, value_parser = commonfate_server::config::non_negative_rate)]
+    pub train_steps_per_interaction: f64,
     /// Mask loss of the retraining on interaction labels: rsl (robust set loss) or ce.
     #[arg(long, default_value = "rsl")]
     pub loss: String,
@@ -487,6 +492,7 @@ fn serve(
     cfg.model = Some(model0.to_path_buf());
     cfg.update_interval = args.update_interval;
     cfg.train_steps = args.train_steps;
+    cfg.train_steps_per_interaction = args.train_steps_per_interaction;
     cfg.train_loss = args.loss.clone();
     cfg.train_preset = args.preset.clone();
     cfg.request_timeout_secs = 600;
@@ -708,6 +714,29 @@ fn rounds(
         {
             std::thread::sleep(Duration::from_millis(300));
         }
+        if target >= args.interactions && args.update_interval > 0 {
+            // The robots are done: one last run on the interactions that came after the last
+            // one (fewer than --update-interval), so the last version has seen them all.
+            let upto = rt.block_on(store.last_trained_upto())?;
+            let (pending, _) = rt.block_on(store.labelled_interactions_after(upto))?;
+            if pending > 0 {
+                crate::progress::say(
+                    &ui.status,
+                    format!(
+                        "last retraining, on the {pending} interactions since the last run; latest {latest}"
+                    ),
+                );
+                let outcome = rt.block_on(server.scheduler.flush())?;
+                if let commonfate_server::scheduler::StepOutcome::Ran { state, .. } = outcome
+                    && state == commonfate_server::store::RunState::Failed
+                {
+                    crate::progress::println(
+                        &ui.status,
+                        "the last retraining failed (GET /training has why)",
+                    );
+                }
+            }
+        }
     }
     bar.finish();
     Ok((points, evaluated))
@@ -745,6 +774,7 @@ fn finish(
             "policy_scales": args.policy_scales, "policy_windows": args.policy_windows,
             "background_interval": args.background_interval,
             "update_interval": args.update_interval, "train_steps": args.train_steps,
+            "train_steps_per_interaction": args.train_steps_per_interaction,
             "loss": args.loss, "passive_loss": args.passive_loss, "preset": args.preset, "test_images": args.test_images,
             "val_images": args.val_images, "seed": args.seed, "pause": args.pause,
         }),

@@ -162,6 +162,17 @@ pub struct ServerConfig {
     #[arg(long, env = "COMMONFATE_TRAIN_STEPS", default_value_t = 300)]
     pub train_steps: usize,
 
+    /// More steps when more has arrived: a run trains at least this many steps per new
+    /// labelled interaction since the last run (0 = always `--train-steps`). A run's steps are
+    /// the larger of the two, so training keeps pace with the data when the robots get ahead.
+    #[arg(
+        long,
+        env = "COMMONFATE_TRAIN_STEPS_PER_INTERACTION",
+        default_value_t = 0.0,
+        value_parser = non_negative_rate
+    )]
+    pub train_steps_per_interaction: f64,
+
     /// Batch size of scheduled training.
     #[arg(long, env = "COMMONFATE_TRAIN_BATCH", default_value_t = 32)]
     pub train_batch: usize,
@@ -186,6 +197,15 @@ pub struct ServerConfig {
     /// Images of the validation set used (the first N by id; 0 = all).
     #[arg(long, env = "COMMONFATE_VALIDATION_IMAGES", default_value_t = 0)]
     pub validation_images: usize,
+}
+
+/// A rate that must be a finite number ≥ 0 (a clap value parser).
+pub fn non_negative_rate(s: &str) -> Result<f64, String> {
+    match s.parse::<f64>() {
+        Ok(v) if v.is_finite() && v >= 0.0 => Ok(v),
+        Ok(_) => Err(format!("{s} is not a finite number ≥ 0")),
+        Err(e) => Err(format!("{s}: {e}")),
+    }
 }
 
 impl ServerConfig {
@@ -255,6 +275,17 @@ mod tests {
             ("rsl", "fast")
         );
         assert!(d.worker_tokens.is_empty() && d.admin_tokens.is_empty() && d.model.is_none());
+        assert_eq!(d.train_steps_per_interaction, 0.0);
+    }
+
+    #[test]
+    fn steps_per_interaction_must_be_finite_and_not_negative() {
+        let w = Wrap::parse_from(["x", "--train-steps-per-interaction", "1.5"]);
+        assert_eq!(w.cfg.train_steps_per_interaction, 1.5);
+        for bad in ["-1", "NaN", "inf", "many"] {
+            let r = Wrap::try_parse_from(["x", "--train-steps-per-interaction", bad]);
+            assert!(r.is_err(), "{bad} was accepted");
+        }
     }
 
     #[test]

@@ -67,6 +67,17 @@ pub fn uniform_subset<T>(items: &mut Vec<T>, keep: usize, seed: u64) {
     });
 }
 
+/// Steps of a run on `pending` new labelled interactions: `--train-steps`, or more when
+/// `--train-steps-per-interaction` asks for more.
+pub fn run_steps(steps: usize, per_interaction: f64, pending: i64) -> usize {
+    let grown = (per_interaction * pending.max(0) as f64).ceil();
+    if grown.is_finite() && grown > steps as f64 {
+        grown as usize
+    } else {
+        steps
+    }
+}
+
 /// The scheduler. Cheap to clone.
 #[derive(Debug, Clone)]
 pub struct Scheduler {
@@ -211,20 +222,32 @@ impl Scheduler {
     /// since the last (successful or rejected) run, and none is in progress.
     pub async fn step(&self) -> anyhow::Result<StepOutcome> {
         let interval = self.config.update_interval;
+        self.step_if(|pending| interval > 0 && pending >= interval)
+            .await
+    }
+
+    /// Does one run on every labelled interaction since the last run, however few (at least
+    /// one), unless a run is in progress: for when no more interactions are coming, such as
+    /// the end of a demo, so that the last version has seen them all.
+    pub async fn flush(&self) -> anyhow::Result<StepOutcome> {
+        self.step_if(|pending| pending > 0).await
+    }
+
+    async fn step_if(&self, due: impl Fn(u64) -> bool) -> anyhow::Result<StepOutcome> {
         let last = self.store.last_trained_upto().await?;
         let (pending, upto) = self.store.labelled_interactions_after(last).await?;
-        if interval == 0 || (pending as u64) < interval {
+        if !due(pending.max(0) as u64) {
             return Ok(StepOutcome::NotDue { pending });
         }
         if self.busy.swap(true, Ordering::SeqCst) {
             return Ok(StepOutcome::NotDue { pending });
         }
-        let result = self.run(upto).await;
+        let result = self.run(upto, pending).await;
         self.busy.store(false, Ordering::SeqCst);
         result
     }
 
-    async fn run(&self, upto: i64) -> anyhow::Result<StepOutcome> {
+    async fn run(&self, upto: i64, pending: i64) -> anyhow::Result<StepOutcome> {
         let (mut rows, mut backgrounds): (Vec<_>, Vec<_>) = self
             .store
             .list_examples(&ExampleFilter::default())
@@ -258,7 +281,11 @@ impl Scheduler {
         }
         .filter(|d| d.join(files::WEIGHTS).is_file());
         let parent_id = init_dir.as_ref().and(active.as_ref()).map(|v| v.id);
-        let steps = self.config.train_steps;
+        let steps = run_steps(
+            self.config.train_steps,
+            self.config.train_steps_per_interaction,
+            pending,
+        );
         let loss = self.config.train_loss.clone();
         let run_id = self
             .store
@@ -475,7 +502,21 @@ impl Scheduler {
 
 #[cfg(test)]
 mod tests {
-    use super::uniform_subset;
+    use super::{run_steps, uniform_subset};
+
+    #[test]
+    fn run_steps_grow_with_the_pending_interactions() {
+        assert_eq!(run_steps(300, 0.0, 5000), 300, "off: always --train-steps");
+        assert_eq!(
+            run_steps(300, 1.0, 100),
+            300,
+            "never fewer than --train-steps"
+        );
+        assert_eq!(run_steps(300, 1.0, 1200), 1200);
+        assert_eq!(run_steps(300, 0.75, 1001), 751, "rounded up");
+        assert_eq!(run_steps(0, 2.0, 0), 0);
+        assert_eq!(run_steps(10, 2.0, -4), 10, "no pending count below zero");
+    }
 
     #[test]
     fn uniform_subset_keeps_an_ordered_spread_sample() {

@@ -168,7 +168,7 @@ impl Application {
     /// Serves on a task of the current tokio runtime until [`InProcessServer::stop`]: the
     /// in-process server of the demo, the experiments and the benches.
     pub fn spawn(self) -> InProcessServer {
-        let (addr, state) = (self.addr, self.state.clone());
+        let (addr, state, scheduler) = (self.addr, self.state.clone(), self.scheduler.clone());
         let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
         let task = tokio::spawn(self.run_until(async {
             let _ = stopped.await;
@@ -177,6 +177,7 @@ impl Application {
             url: format!("http://{addr}"),
             addr,
             state,
+            scheduler,
             stop,
             task,
         }
@@ -194,6 +195,8 @@ pub struct InProcessServer {
     pub addr: SocketAddr,
     /// Its state (store, registry, engine), for callers that look inside.
     pub state: AppState,
+    /// Its training scheduler (the demo asks it for a last run when the robots are done).
+    pub scheduler: crate::scheduler::Scheduler,
     stop: tokio::sync::oneshot::Sender<()>,
     task: tokio::task::JoinHandle<anyhow::Result<()>>,
 }

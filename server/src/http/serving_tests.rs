@@ -753,6 +753,37 @@ async fn scheduler_trains_from_scratch_then_fine_tunes_and_swaps() {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_run_trains_more_steps_when_more_interactions_wait() {
+    use crate::scheduler::StepOutcome;
+    let app = TestApp::new(|c| {
+        fast_training(c);
+        c.train_steps_per_interaction = 1.5;
+    })
+    .await;
+    let s = scheduler(&app);
+    upload_synth(&app, 1..6).await;
+    let StepOutcome::Ran { version, .. } = s.step().await.unwrap() else {
+        panic!("a run was due")
+    };
+    assert_eq!(version.as_deref(), Some("v1"));
+    let (_, b, _) = app.get("/training").await;
+    let t: Value = serde_json::from_slice(&b).unwrap();
+    // 5 waiting × 1.5 = 7.5, rounded up; more than --train-steps' 2.
+    assert_eq!(t["runs"][0]["steps"], 8, "{t}");
+
+    // Fewer than --update-interval (3) waiting: not due, but a flush trains on them.
+    upload_synth(&app, 6..8).await;
+    assert_eq!(s.step().await.unwrap(), StepOutcome::NotDue { pending: 2 });
+    let StepOutcome::Ran { version, .. } = s.flush().await.unwrap() else {
+        panic!("a flush with interactions waiting runs")
+    };
+    assert_eq!(version.as_deref(), Some("v2"));
+    let v2 = app.state.store.get_model_version(2).await.unwrap().unwrap();
+    assert_eq!(v2.interactions_seen, Some(7));
+    assert_eq!(s.flush().await.unwrap(), StepOutcome::NotDue { pending: 0 });
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_server_without_the_training_lease_registers_no_version() {
     use crate::scheduler::StepOutcome;
     use crate::store::RunState;
