@@ -305,7 +305,7 @@ impl Scheduler {
             .join("training")
             .join(format!("run-{run_id}"));
         let outcome = self
-            .train_register(run_id, &rows, &work, init_dir, parent_id, upto, seen)
+            .train_register(run_id, &rows, steps, &work, init_dir, parent_id, upto, seen)
             .await;
         let _ = std::fs::remove_dir_all(&work);
         match outcome {
@@ -351,6 +351,7 @@ impl Scheduler {
         &self,
         run_id: i64,
         rows: &[crate::store::ExampleRow],
+        steps: usize,
         work: &Path,
         init_dir: Option<PathBuf>,
         parent_id: Option<i64>,
@@ -403,7 +404,7 @@ impl Scheduler {
         .await??;
         let net_cfg = NetConfig::preset(&self.config.train_preset)?;
         let cfg = TrainConfig {
-            steps: self.config.train_steps,
+            steps,
             batch: self.config.train_batch,
             loss: MaskLoss::from_name(&self.config.train_loss)?,
             seed: run_id as u64,
@@ -425,6 +426,7 @@ impl Scheduler {
         let last = report.log.last();
         let mut metrics = serde_json::json!({
             "train_seconds": report.seconds,
+            "steps_trained": last.map(|e| e.step),
             "loss": last.map(|e| e.loss),
             "score_loss": last.and_then(|e| e.score_loss),
             "mask_loss": last.and_then(|e| e.mask_loss),

@@ -770,6 +770,8 @@ async fn a_run_trains_more_steps_when_more_interactions_wait() {
     let t: Value = serde_json::from_slice(&b).unwrap();
     // 5 waiting × 1.5 = 7.5, rounded up; more than --train-steps' 2.
     assert_eq!(t["runs"][0]["steps"], 8, "{t}");
+    // The optimizer ran them: the training log's last step, not only the run's record.
+    assert_eq!(t["runs"][0]["metrics"]["steps_trained"], 8, "{t}");
 
     // Fewer than --update-interval (3) waiting: not due, but a flush trains on them.
     upload_synth(&app, 6..8).await;
