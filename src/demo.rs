@@ -59,8 +59,8 @@ pub struct DemoArgs {
     /// A retraining trains at least this many steps per interaction that arrived since the
     /// last one (0 = always --train-steps): when the robots get ahead of the training, the
     /// next run is longer, and every interaction is trained on about this many steps. Off by
-    /// default: 1.5 trains 2.25 times the steps, and in one measured run it raised validation
-    /// AP but not test AP (docs/results.md).
+    /// default: 1.5 trains 2.25 times the steps, and in the two measured runs it raised
+    /// validation AP but not test AP (docs/results.md).
     #[arg(long, default_value_t = 0.0, value_parser = commonfate_server::config::non_negative_rate)]
     pub train_steps_per_interaction: f64,
     /// Mask loss of the retraining on interaction labels: rsl (robust set loss) or ce.
