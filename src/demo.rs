@@ -63,6 +63,11 @@ pub struct DemoArgs {
     /// validation AP but not test AP (docs/results.md).
     #[arg(long, default_value_t = 0.0, value_parser = commonfate_server::config::non_negative_rate)]
     pub train_steps_per_interaction: f64,
+    /// Share of each retraining's positives drawn from the passive pretraining pairs (the
+    /// server's --replay-coco / --replay-share; 0 = none, the robots' labels only). Needs
+    /// --passive > 0.
+    #[arg(long, default_value_t = 0.0, value_parser = commonfate_server::config::share)]
+    pub replay_share: f64,
     /// Mask loss of the retraining on interaction labels: rsl (robust set loss) or ce.
     #[arg(long, default_value = "rsl")]
     pub loss: String,
@@ -404,6 +409,9 @@ fn check_args(args: &DemoArgs) -> anyhow::Result<()> {
     }
     commonfate_model::loss::MaskLoss::from_name(&args.loss).context("--loss")?;
     commonfate_model::loss::MaskLoss::from_name(&args.passive_loss).context("--passive-loss")?;
+    if args.replay_share > 0.0 && args.passive == 0 {
+        anyhow::bail!("--replay-share replays the passive pairs: it needs --passive > 0");
+    }
     policy_query(args)?;
     Ok(())
 }
@@ -448,6 +456,11 @@ fn render_sets(args: &DemoArgs, ui: &Ui) -> anyhow::Result<(Evaluator, BottomUpS
     Ok((evaluator, bottom_up))
 }
 
+/// Where the demo records its passive pretraining pairs (a COCO directory).
+fn passive_dir(args: &DemoArgs) -> PathBuf {
+    args.out.join("sets").join("passive")
+}
+
 /// Stage 2: passive pretraining (or an untrained start); the first model's directory.
 fn pretrain(args: &DemoArgs, ui: &Ui) -> anyhow::Result<PathBuf> {
     let model0 = args.out.join("models").join("pretrained");
@@ -463,7 +476,7 @@ fn pretrain(args: &DemoArgs, ui: &Ui) -> anyhow::Result<PathBuf> {
     )?);
     let loss = commonfate_model::loss::MaskLoss::from_name(&args.passive_loss)?;
     pretrain_passive(
-        &args.out.join("sets").join("passive"),
+        &passive_dir(args),
         &model0,
         &net_cfg,
         (args.passive, args.passive_steps),
@@ -495,6 +508,10 @@ fn serve(
     cfg.update_interval = args.update_interval;
     cfg.train_steps = args.train_steps;
     cfg.train_steps_per_interaction = args.train_steps_per_interaction;
+    if args.replay_share > 0.0 {
+        cfg.replay_coco = vec![passive_dir(args)];
+        cfg.replay_share = args.replay_share;
+    }
     cfg.train_loss = args.loss.clone();
     cfg.train_preset = args.preset.clone();
     cfg.request_timeout_secs = 600;
@@ -777,6 +794,7 @@ fn finish(
             "background_interval": args.background_interval,
             "update_interval": args.update_interval, "train_steps": args.train_steps,
             "train_steps_per_interaction": args.train_steps_per_interaction,
+            "replay_share": args.replay_share,
             "loss": args.loss, "passive_loss": args.passive_loss, "preset": args.preset, "test_images": args.test_images,
             "val_images": args.val_images, "seed": args.seed, "pause": args.pause,
         }),

@@ -341,6 +341,67 @@ impl Dataset for TrainSet {
     }
 }
 
+/// Two sets as one, where `replay`'s images are repeated (by index, never copied) so that
+/// they make about `share` of the images with objects, which is what the sampler draws
+/// positives from: e.g. the passive pretraining pairs mixed into every retraining on a
+/// robot's labels, so that the fine-tuned model keeps what it learnt from them however
+/// many labels the robot adds.
+#[derive(Debug, Clone)]
+pub struct Replay {
+    base: TrainSet,
+    replay: TrainSet,
+    repeats: usize,
+}
+
+impl Replay {
+    /// `base` with `replay` repeated so that about `share` (`0 ≤ share < 1`) of the images
+    /// with an object are `replay`'s; at least once each, whatever the share.
+    pub fn new(base: TrainSet, replay: TrainSet, share: f64) -> Self {
+        let with_objects = |s: &TrainSet| s.images.iter().filter(|i| !i.objects.is_empty()).count();
+        let (b, r) = (with_objects(&base), with_objects(&replay));
+        let share = share.clamp(0.0, 0.99);
+        let repeats = if r == 0 {
+            1
+        } else {
+            ((share / (1.0 - share) * b as f64 / r as f64).round() as usize).max(1)
+        };
+        Self {
+            base,
+            replay,
+            repeats,
+        }
+    }
+
+    /// How many times each replayed image is in the set.
+    pub fn repeats(&self) -> usize {
+        self.repeats
+    }
+}
+
+impl Dataset for Replay {
+    fn len(&self) -> usize {
+        self.base.len() + self.replay.len() * self.repeats
+    }
+
+    fn image(&self, i: usize) -> &TrainImage {
+        match i.checked_sub(self.base.len()) {
+            None => &self.base.images[i],
+            Some(j) => &self.replay.images[j % self.replay.len().max(1)],
+        }
+    }
+
+    /// The distinct images of both sets (a replayed image counts once).
+    fn info(&self) -> DataInfo {
+        let (a, b) = (self.base.info(), self.replay.info());
+        DataInfo {
+            sources: a.sources.into_iter().chain(b.sources).collect(),
+            images: a.images + b.images,
+            objects: a.objects + b.objects,
+            negatives: a.negatives + b.negatives,
+        }
+    }
+}
+
 /// Sampling and augmentation parameters (the module notes describe each).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct SamplingConfig {
@@ -1198,6 +1259,38 @@ mod tests {
             })
             .collect();
         Arc::new(TrainSet::from_images("tiny", images))
+    }
+
+    #[test]
+    fn replay_makes_its_share_of_the_images_with_objects_without_copying() {
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        let set = |n: usize, name: &str, rng: &mut ChaCha8Rng| {
+            let images = (0..n)
+                .map(|i| {
+                    let (img, masks) = synthetic::image(64, 48, 1, rng);
+                    TrainImage::new(format!("{name}{i}"), img, &masks)
+                })
+                .collect();
+            TrainSet::from_images(name, images)
+        };
+        let base = set(30, "robot", &mut rng);
+        let replay = set(5, "passive", &mut rng);
+        let r = Replay::new(base, replay, 0.25);
+        // 0.25 / 0.75 × 30 / 5 = 2 repeats: 10 of the 40 images are replayed.
+        assert_eq!(r.repeats(), 2);
+        assert_eq!(r.len(), 40);
+        let replayed = (0..r.len())
+            .filter(|&i| r.image(i).name.starts_with("passive"))
+            .count();
+        assert_eq!(replayed, 10);
+        assert!(std::ptr::eq(r.image(30), r.image(35)));
+        assert_eq!(r.image(34).name, "passive4");
+        // The set's description counts each image once.
+        assert_eq!(r.info().images, 35);
+        assert_eq!(r.info().sources.len(), 2);
+        // A share of 0 still replays every image once.
+        let r0 = Replay::new(set(3, "a", &mut rng), set(2, "b", &mut rng), 0.0);
+        assert_eq!((r0.repeats(), r0.len()), (1, 5));
     }
 
     #[test]

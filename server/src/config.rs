@@ -185,6 +185,24 @@ pub struct ServerConfig {
     #[arg(long, env = "COMMONFATE_TRAIN_PRESET", default_value = "fast")]
     pub train_preset: String,
 
+    /// COCO directories mixed into every scheduled training run beside the store's examples
+    /// (repeatable; comma separated in the variable): e.g. the passive pretraining pairs the
+    /// first model learnt from, so that fine-tuning on the robots' labels does not forget
+    /// them. Checked at startup; read again by each run.
+    #[arg(long, env = "COMMONFATE_REPLAY_COCO", value_delimiter = ',')]
+    pub replay_coco: Vec<PathBuf>,
+
+    /// Share of a run's images with objects that come from `--replay-coco` (its images are
+    /// repeated to reach it, each at least once): at 0.25 a quarter of the positives a run
+    /// samples are replayed ones, however many labels the store holds.
+    #[arg(
+        long,
+        env = "COMMONFATE_REPLAY_SHARE",
+        default_value_t = 0.25,
+        value_parser = share
+    )]
+    pub replay_share: f64,
+
     /// COCO directory to validate each trained model on (AP@0.5); with it a model whose AP
     /// drops more than `--max-ap-drop` below the active one's is kept but not activated.
     #[arg(long, env = "COMMONFATE_VALIDATION_COCO")]
@@ -204,6 +222,15 @@ pub fn non_negative_rate(s: &str) -> Result<f64, String> {
     match s.parse::<f64>() {
         Ok(v) if v.is_finite() && v >= 0.0 => Ok(v),
         Ok(_) => Err(format!("{s} is not a finite number ≥ 0")),
+        Err(e) => Err(format!("{s}: {e}")),
+    }
+}
+
+/// A share: a number in [0, 1) (a clap value parser).
+pub fn share(s: &str) -> Result<f64, String> {
+    match s.parse::<f64>() {
+        Ok(v) if (0.0..1.0).contains(&v) => Ok(v),
+        Ok(_) => Err(format!("{s} is not in [0, 1)")),
         Err(e) => Err(format!("{s}: {e}")),
     }
 }
@@ -284,6 +311,24 @@ mod tests {
         assert_eq!(w.cfg.train_steps_per_interaction, 1.5);
         for bad in ["-1", "NaN", "inf", "many"] {
             let r = Wrap::try_parse_from(["x", "--train-steps-per-interaction", bad]);
+            assert!(r.is_err(), "{bad} was accepted");
+        }
+    }
+
+    #[test]
+    fn replay_sets_repeat_or_split_and_the_share_is_checked() {
+        let w = Wrap::parse_from(["x", "--replay-coco", "a,b", "--replay-coco", "c"]);
+        assert_eq!(w.cfg.replay_coco.len(), 3);
+        assert_eq!(w.cfg.replay_share, 0.25);
+        assert!(ServerConfig::defaults("/tmp/x").replay_coco.is_empty());
+        assert_eq!(
+            Wrap::parse_from(["x", "--replay-share", "0"])
+                .cfg
+                .replay_share,
+            0.0
+        );
+        for bad in ["1", "-0.1", "NaN", "half"] {
+            let r = Wrap::try_parse_from(["x", "--replay-share", bad]);
             assert!(r.is_err(), "{bad} was accepted");
         }
     }

@@ -14,6 +14,10 @@
 //! ([`crate::label::negatives`]), kept as a crop around it: a score-head negative there,
 //! never "the whole image is background". Other negatives (a place where nothing appeared)
 //! say nothing about a place the model proposed and are left out.
+//!
+//! With `--replay-coco`, every run also trains on those COCO sets (e.g. the passive pairs the
+//! first model was pretrained on), repeated so that they make `--replay-share` of the images
+//! with objects ([`commonfate_model::data::Replay`]).
 
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -22,7 +26,7 @@ use std::time::Duration;
 
 use anyhow::Context;
 use commonfate_model::config::NetConfig;
-use commonfate_model::data::{Dataset, TrainImage, TrainSet};
+use commonfate_model::data::{Dataset, Replay, TrainImage, TrainSet};
 use commonfate_model::eval::EvalReport;
 use commonfate_model::loss::MaskLoss;
 use commonfate_model::proposals::{ProposalEngine, ProposalOptions};
@@ -363,6 +367,8 @@ impl Scheduler {
         let n_rows = rows.iter().filter(|r| r.negative_window.is_none()).count();
         let n_backgrounds = rows.len() - n_rows;
         let rows = rows.to_vec();
+        let (replay_dirs, replay_share) =
+            (self.config.replay_coco.clone(), self.config.replay_share);
         let set = tokio::task::spawn_blocking(move || -> anyhow::Result<TrainSet> {
             let mut images = Vec::with_capacity(rows.len());
             // The crop around a background window without an extent: the positives' median.
@@ -402,6 +408,25 @@ impl Scheduler {
             Ok(TrainSet::from_images("interaction store", images))
         })
         .await??;
+        // The replayed sets (--replay-coco), repeated to their share of the positives.
+        let (data, replay): (Arc<dyn Dataset>, Option<(usize, usize)>) = if replay_dirs.is_empty() {
+            (Arc::new(set), None)
+        } else {
+            tokio::task::spawn_blocking(move || -> anyhow::Result<_> {
+                let mut sets = replay_dirs.iter().map(|d| {
+                    TrainSet::from_coco(d).with_context(|| format!("replay set {}", d.display()))
+                });
+                let mut replay = sets.next().context("no replay set")??;
+                for next in sets {
+                    replay = replay.merge(next?);
+                }
+                let images = replay.len();
+                let blend = Replay::new(set, replay, replay_share);
+                let repeats = blend.repeats();
+                Ok((Arc::new(blend) as Arc<dyn Dataset>, Some((images, repeats))))
+            })
+            .await??
+        };
         let net_cfg = NetConfig::preset(&self.config.train_preset)?;
         let cfg = TrainConfig {
             steps,
@@ -417,7 +442,6 @@ impl Scheduler {
             init: init_dir,
             force: true,
         };
-        let data: Arc<dyn Dataset> = Arc::new(set);
         let report = tokio::task::spawn_blocking({
             let out = out.clone();
             move || train(&net_cfg, &cfg, data, &out, &opts, &mut |_| {})
@@ -432,6 +456,10 @@ impl Scheduler {
             "mask_loss": last.and_then(|e| e.mask_loss),
             "training_run": run_id,
         });
+        if let Some((images, repeats)) = replay {
+            metrics["replay_images"] = serde_json::json!(images);
+            metrics["replay_repeats"] = serde_json::json!(repeats);
+        }
         let mut state = RunState::Succeeded;
         let mut message = None;
         if let Some(coco) = self.config.validation_coco.clone() {
@@ -483,6 +511,7 @@ impl Scheduler {
                     data: Some(serde_json::json!({
                         "positives": n_rows,
                         "background_windows": n_backgrounds,
+                        "replay_images": replay.map(|r| r.0),
                         "upto_interaction": upto,
                     })),
                     metrics: metrics.clone(),

@@ -32,6 +32,16 @@ impl Application {
         commonfate_model::loss::MaskLoss::from_name(&config.train_loss).context("--train-loss")?;
         commonfate_model::config::NetConfig::preset(&config.train_preset)
             .context("--train-preset")?;
+        for dir in &config.replay_coco {
+            let ds = commonfate_proto::coco::CocoDataset::load(dir)
+                .with_context(|| format!("--replay-coco {}", dir.display()))?;
+            if ds.annotations.is_empty() {
+                anyhow::bail!(
+                    "--replay-coco {}: no annotation to replay (a set with objects is needed)",
+                    dir.display()
+                );
+            }
+        }
         let database_url = config.database_url.as_ref().map(|u| u.expose());
         let store = Store::connect_with_blobs(database_url, config.blobs.as_deref(), &config.data)
             .await

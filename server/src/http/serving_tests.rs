@@ -786,6 +786,60 @@ async fn a_run_trains_more_steps_when_more_interactions_wait() {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_run_mixes_the_replay_sets_in_at_their_share() {
+    use crate::scheduler::StepOutcome;
+    use commonfate_sim::dataset::{DatasetSpec, Preset, write_dataset};
+    let dir = tempfile::tempdir().unwrap();
+    let coco = dir.path().join("passive");
+    let spec = DatasetSpec {
+        count: 2,
+        ..DatasetSpec::preset(Preset::Human, 7)
+    };
+    write_dataset(&spec, &coco, false, 1, &|| {}).unwrap();
+    let app = TestApp::new(|c| {
+        fast_training(c);
+        c.replay_coco = vec![coco.clone()];
+        c.replay_share = 0.5;
+    })
+    .await;
+    upload_synth(&app, 1..4).await;
+    let StepOutcome::Ran { version, .. } = scheduler(&app).step().await.unwrap() else {
+        panic!("a run was due")
+    };
+    assert_eq!(version.as_deref(), Some("v1"));
+    let v1 = app.state.store.get_model_version(1).await.unwrap().unwrap();
+    let positives = v1.data.as_ref().unwrap()["positives"].as_u64().unwrap();
+    assert!(positives > 0, "{:?}", v1.data);
+    assert_eq!(v1.data.as_ref().unwrap()["replay_images"], 2);
+    // Half of the images with objects are replayed: the 2 replayed images are repeated to
+    // match the store's positives.
+    let repeats = v1.metrics["replay_repeats"].as_u64().unwrap();
+    assert_eq!(repeats, (positives as f64 / 2.0).round().max(1.0) as u64);
+    assert_eq!(v1.metrics["replay_images"], 2);
+}
+
+#[tokio::test]
+async fn a_replay_set_that_cannot_be_read_stops_the_start() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut cfg = crate::config::ServerConfig::defaults(dir.path().join("data"));
+    cfg.replay_coco = vec![dir.path().join("missing")];
+    let Err(e) = crate::startup::Application::build(cfg.clone()).await else {
+        panic!("a missing replay set is an error")
+    };
+    assert!(format!("{e:#}").contains("--replay-coco"), "{e:#}");
+    // A set without a single annotation has nothing to replay.
+    let empty = dir.path().join("empty");
+    commonfate_proto::coco::CocoDataset::new()
+        .save(&empty)
+        .unwrap();
+    cfg.replay_coco = vec![empty];
+    let Err(e) = crate::startup::Application::build(cfg).await else {
+        panic!("an empty replay set is an error")
+    };
+    assert!(format!("{e:#}").contains("no annotation"), "{e:#}");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_server_without_the_training_lease_registers_no_version() {
     use crate::scheduler::StepOutcome;
     use crate::store::RunState;
