@@ -386,7 +386,7 @@ impl Dataset for Replay {
     fn image(&self, i: usize) -> &TrainImage {
         match i.checked_sub(self.base.len()) {
             None => &self.base.images[i],
-            Some(j) => &self.replay.images[j % self.replay.len().max(1)],
+            Some(j) => &self.replay.images[j % self.replay.len()],
         }
     }
 

@@ -219,18 +219,19 @@ pub struct ServerConfig {
 
 /// A rate that must be a finite number ≥ 0 (a clap value parser).
 pub fn non_negative_rate(s: &str) -> Result<f64, String> {
-    match s.parse::<f64>() {
-        Ok(v) if v.is_finite() && v >= 0.0 => Ok(v),
-        Ok(_) => Err(format!("{s} is not a finite number ≥ 0")),
-        Err(e) => Err(format!("{s}: {e}")),
-    }
+    number_where(s, |v| v.is_finite() && v >= 0.0, "a finite number ≥ 0")
 }
 
 /// A share: a number in [0, 1) (a clap value parser).
 pub fn share(s: &str) -> Result<f64, String> {
+    number_where(s, |v| (0.0..1.0).contains(&v), "in [0, 1)")
+}
+
+/// `s` as a number for which `ok` holds; otherwise an error saying it is not `wanted`.
+fn number_where(s: &str, ok: fn(f64) -> bool, wanted: &str) -> Result<f64, String> {
     match s.parse::<f64>() {
-        Ok(v) if (0.0..1.0).contains(&v) => Ok(v),
-        Ok(_) => Err(format!("{s} is not in [0, 1)")),
+        Ok(v) if ok(v) => Ok(v),
+        Ok(_) => Err(format!("{s} is not {wanted}")),
         Err(e) => Err(format!("{s}: {e}")),
     }
 }

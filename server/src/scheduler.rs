@@ -369,7 +369,10 @@ impl Scheduler {
         let rows = rows.to_vec();
         let (replay_dirs, replay_share) =
             (self.config.replay_coco.clone(), self.config.replay_share);
-        let set = tokio::task::spawn_blocking(move || -> anyhow::Result<TrainSet> {
+        // The store's examples and the replayed sets (--replay-coco), repeated to their share
+        // of the positives; with the replay's (images, repeats).
+        type Data = (Arc<dyn Dataset>, Option<(usize, usize)>);
+        let (data, replay) = tokio::task::spawn_blocking(move || -> anyhow::Result<Data> {
             let mut images = Vec::with_capacity(rows.len());
             // The crop around a background window without an extent: the positives' median.
             let mut extents: Vec<f64> = rows
@@ -405,28 +408,27 @@ impl Scheduler {
                     std::slice::from_ref(&mask),
                 ));
             }
-            Ok(TrainSet::from_images("interaction store", images))
+            let set = TrainSet::from_images("interaction store", images);
+            let mut replay: Option<TrainSet> = None;
+            for d in &replay_dirs {
+                let next = TrainSet::from_coco(d)
+                    .with_context(|| format!("replay set {}", d.display()))?;
+                replay = Some(match replay {
+                    Some(r) => r.merge(next),
+                    None => next,
+                });
+            }
+            Ok(match replay {
+                None => (Arc::new(set), None),
+                Some(replay) => {
+                    let images = replay.len();
+                    let blend = Replay::new(set, replay, replay_share);
+                    let repeats = blend.repeats();
+                    (Arc::new(blend), Some((images, repeats)))
+                }
+            })
         })
         .await??;
-        // The replayed sets (--replay-coco), repeated to their share of the positives.
-        let (data, replay): (Arc<dyn Dataset>, Option<(usize, usize)>) = if replay_dirs.is_empty() {
-            (Arc::new(set), None)
-        } else {
-            tokio::task::spawn_blocking(move || -> anyhow::Result<_> {
-                let mut sets = replay_dirs.iter().map(|d| {
-                    TrainSet::from_coco(d).with_context(|| format!("replay set {}", d.display()))
-                });
-                let mut replay = sets.next().context("no replay set")??;
-                for next in sets {
-                    replay = replay.merge(next?);
-                }
-                let images = replay.len();
-                let blend = Replay::new(set, replay, replay_share);
-                let repeats = blend.repeats();
-                Ok((Arc::new(blend) as Arc<dyn Dataset>, Some((images, repeats))))
-            })
-            .await??
-        };
         let net_cfg = NetConfig::preset(&self.config.train_preset)?;
         let cfg = TrainConfig {
             steps,
