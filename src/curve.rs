@@ -705,7 +705,7 @@ pub fn markdown(r: &CurveReport) -> String {
     }
     let _ = writeln!(
         s,
-        "\n## Labels per camera (all stages)\n\n| camera | pick positives | recall of carried objects | mean pick-mask IoU with the truth | place positives |\n|---|---|---|---|---|"
+        "\n## Labels per camera (all stages)\n\n| camera | pick positives | recall of carried objects | mean pick-mask IoU with the truth | place positives | positive picks of pushes (gripper empty) | their masks' IoU with the pushed object |\n|---|---|---|---|---|---|---|"
     );
     let mut cams: Vec<crate::harness::collect::CameraStats> = Vec::new();
     for st in &r.stages {
@@ -719,11 +719,13 @@ pub fn markdown(r: &CurveReport) -> String {
     for (i, c) in cams.iter().enumerate() {
         let _ = writeln!(
             s,
-            "| {i} | {} | {:.1} % | {:.3} | {} |",
+            "| {i} | {} | {:.1} % | {:.3} | {} | {} | {:.3} |",
             c.pick_positive,
             100.0 * c.pick_positive_carried as f64 / c.carried.max(1) as f64,
             c.pick_iou_sum / c.pick_iou_n.max(1) as f64,
-            c.place_positive
+            c.place_positive,
+            c.pushed,
+            c.pushed_iou_sum / c.pushed_iou_n.max(1) as f64
         );
     }
     let losses: Vec<&Point> = r

@@ -45,6 +45,8 @@ enum Command {
     Work(commonfate_worker::cli_work::WorkArgs),
     /// The simulated tabletop: COCO benchmark sets, preview sheet, pick error-mode mix.
     Sim(commonfate_sim::cli::SimArgs),
+    /// Average the weights of model directories of one configuration into a new model.
+    Average(commonfate_model::soup::AverageArgs),
     /// Evaluate an exported model on a COCO directory: AP@0.3/0.5 and per-stage timings.
     Eval(commonfate_model::eval_cli::EvalArgs),
     /// The downstream task: move objects (sim robot) until the table looks like a target
@@ -91,6 +93,7 @@ fn main() -> anyhow::Result<()> {
         Command::Train(args) => pull::train(args.pull, args.train),
         Command::Work(args) => commonfate_worker::cli_work::run(args),
         Command::Sim(args) => commonfate_sim::cli::run(args),
+        Command::Average(args) => commonfate_model::soup::run(args),
         Command::Eval(args) => commonfate_model::eval_cli::run(args),
         Command::Rearrange(args) => rearrange::run(args),
     }

@@ -57,6 +57,9 @@ pub struct Instance {
     pub y0: u32,
     /// The mask inside the box (`mask.width()` × `mask.height()` = box size).
     pub mask: Mask,
+    /// The mask only says where the object is, not its shape (a pushed object's slivers):
+    /// the instance is a score positive and never a mask target or a paste mask.
+    pub score_only: bool,
 }
 
 impl Instance {
@@ -68,7 +71,14 @@ impl Instance {
             x0,
             y0,
             mask: mask.crop(i64::from(x0), i64::from(y0), w, h),
+            score_only: false,
         })
+    }
+
+    /// This instance as a score positive only (see [`Instance::score_only`]).
+    pub fn score_only(mut self) -> Self {
+        self.score_only = true;
+        self
     }
 
     /// Box centre in image pixels.
@@ -121,6 +131,12 @@ impl TrainImage {
             mean: mean_rgb(&rgb),
             rgb,
         }
+    }
+
+    /// This image with every object marked score-only ([`Instance::score_only`]).
+    pub fn score_only(mut self) -> Self {
+        self.objects = self.objects.into_iter().map(Instance::score_only).collect();
+        self
     }
 
     /// A background-only record: the part of `rgb` around `window` that training can reach
@@ -291,15 +307,20 @@ impl TrainSet {
                     im.height
                 )));
             }
-            let mut masks = Vec::new();
+            let mut objects = Vec::new();
             for ann in by_image.get(&im.id).into_iter().flatten() {
                 if ann.iscrowd != 0 {
                     continue;
                 }
-                masks.push(ann.mask().map_err(|e| data_err(e.to_string()))?);
+                let mask = ann.mask().map_err(|e| data_err(e.to_string()))?;
+                objects.extend(
+                    Instance::from_mask(&mask)
+                        .map(|o| if ann.score_only { o.score_only() } else { o }),
+                );
                 annotations += 1;
             }
-            let mut img = TrainImage::new(im.file_name.clone(), rgb, &masks);
+            let mut img = TrainImage::new(im.file_name.clone(), rgb, &[]);
+            img.objects = objects;
             img.negatives = im.negative_windows.clone();
             images.push(img);
         }
@@ -581,6 +602,8 @@ pub struct Sampler {
     rng: ChaCha8Rng,
     /// Images with at least one object.
     with_objects: Vec<usize>,
+    /// Images with at least one object whose mask is a mask target (not score-only).
+    with_masks: Vec<usize>,
     /// Object sizes over the set, for random negative scales.
     sizes: Vec<f64>,
     /// The median object size: the extent of a background window that has none.
@@ -615,15 +638,26 @@ impl Sampler {
             .iter()
             .flat_map(|&i| data.image(i).objects.iter().map(Instance::size))
             .collect();
-        if with_objects.is_empty() {
+        let refuse = |message: &str| {
             let path = match data.info().sources.first() {
                 Some(SourceInfo::Coco { path, .. }) => path.clone(),
                 _ => PathBuf::from("<memory>"),
             };
-            return Err(ModelError::Data {
+            Err(ModelError::Data {
                 path,
-                message: "no object instance to train on".into(),
-            });
+                message: message.into(),
+            })
+        };
+        if with_objects.is_empty() {
+            return refuse("no object instance to train on");
+        }
+        let with_masks: Vec<usize> = with_objects
+            .iter()
+            .copied()
+            .filter(|&i| data.image(i).objects.iter().any(|o| !o.score_only))
+            .collect();
+        if with_masks.is_empty() {
+            return refuse("every object instance is score-only: no mask to train on");
         }
         let random_pool: Vec<usize> = (0..data.len())
             .filter(|&i| data.image(i).negatives.is_empty())
@@ -640,6 +674,7 @@ impl Sampler {
             cfg: cfg.clone(),
             rng: ChaCha8Rng::seed_from_u64(seed),
             with_objects,
+            with_masks,
             sizes,
             backgrounds: Vec::new(),
             random_pool,
@@ -777,9 +812,25 @@ impl Sampler {
         None
     }
 
-    fn random_object(&mut self) -> (usize, usize) {
-        let img = self.with_objects[self.rng.random_range(0..self.with_objects.len())];
-        let o = self.rng.random_range(0..self.data.image(img).objects.len());
+    /// A uniformly drawn image with objects and one of its objects; for a mask target
+    /// (`mask`), one whose mask is known.
+    fn random_object(&mut self, mask: bool) -> (usize, usize) {
+        let pool = if mask {
+            &self.with_masks
+        } else {
+            &self.with_objects
+        };
+        let img = pool[self.rng.random_range(0..pool.len())];
+        let objects = &self.data.image(img).objects;
+        if !mask {
+            return (img, self.rng.random_range(0..objects.len()));
+        }
+        let known = objects.iter().filter(|o| !o.score_only).count();
+        let k = self.rng.random_range(0..known);
+        let o = (0..objects.len())
+            .filter(|&i| !objects[i].score_only)
+            .nth(k)
+            .expect("with_masks holds images with a known mask");
         (img, o)
     }
 
@@ -803,7 +854,7 @@ impl Sampler {
             let positive =
                 kind == BatchKind::Mask || (n as f64) < self.cfg.pos_fraction * size as f64;
             let (img, w, obj) = if positive {
-                let (img, o) = self.random_object();
+                let (img, o) = self.random_object(kind == BatchKind::Mask);
                 (img, self.positive(img, o), Some(o))
             } else {
                 self.negative()
@@ -821,6 +872,8 @@ impl Sampler {
                 };
                 let crop = &mut out.images[start..];
                 match obj {
+                    // A score-only object's mask is not its shape: nothing is pasted around it.
+                    Some(o) if self.data.image(img).objects[o].score_only => {}
                     Some(o) => {
                         let keep = crop_mask(&self.data.image(img).objects[o], &w, &self.net, &aug);
                         paste_over(crop, &donor, &keep);
@@ -953,7 +1006,7 @@ impl Sampler {
         }
         for _ in 0..200 {
             if self.rng.random_bool(self.cfg.hard_fraction) {
-                let (img, o) = self.random_object();
+                let (img, o) = self.random_object(true);
                 if let Some(w) = self.hard_negative(img, o) {
                     return (img, w, Some(o));
                 }
@@ -1610,6 +1663,75 @@ mod tests {
         }
         // No random negative is drawn from an image whose only label is a window.
         assert_eq!(s.random_pool, vec![0]);
+    }
+
+    #[test]
+    fn a_score_only_object_is_a_score_positive_and_never_a_mask_target() {
+        let net = NetConfig::tiny();
+        let mut rng = ChaCha8Rng::seed_from_u64(6);
+        let mut images = Vec::new();
+        for i in 0..4 {
+            let (img, masks) = synthetic::image(96, 80, 1, &mut rng);
+            let im = TrainImage::new(format!("{i}"), img, &masks);
+            images.push(if i == 0 { im } else { im.score_only() });
+        }
+        let data: Arc<dyn Dataset> = Arc::new(TrainSet::from_images("pushed", images));
+        let mut s = Sampler::new(data.clone(), &net, &SamplingConfig::default(), 1).unwrap();
+        let (mut score_draws, mut score_only_draws) = (0, 0);
+        for _ in 0..200 {
+            assert_eq!(
+                s.random_object(true),
+                (0, 0),
+                "mask targets: the one known mask"
+            );
+            let (img, _) = s.random_object(false);
+            score_draws += 1;
+            score_only_draws += usize::from(img != 0);
+        }
+        // Score positives come from every image with an object (3 of 4 are score-only).
+        assert!(
+            score_only_draws > score_draws / 2,
+            "{score_only_draws} of {score_draws}"
+        );
+        for _ in 0..50 {
+            let (img, w, obj) = s.negative();
+            assert!(
+                s.clear_negative(img, &w),
+                "negatives keep clear of score-only objects too"
+            );
+            if let Some(o) = obj {
+                assert!(
+                    !data.image(img).objects[o].score_only,
+                    "hard negatives need a shape"
+                );
+            }
+        }
+        // A set whose objects are all score-only cannot train the mask head.
+        let (img, masks) = synthetic::image(96, 80, 1, &mut rng);
+        let only: Arc<dyn Dataset> = Arc::new(TrainSet::from_images(
+            "only",
+            vec![TrainImage::new("p", img, &masks).score_only()],
+        ));
+        let err = Sampler::new(only, &net, &SamplingConfig::default(), 1).unwrap_err();
+        assert!(err.to_string().contains("score-only"), "{err}");
+    }
+
+    #[test]
+    fn coco_score_only_annotations_are_read() {
+        let dir = tempfile::tempdir().unwrap();
+        synthetic::write_coco(dir.path(), 2, 64, 48, 9).unwrap();
+        let mut ds = CocoDataset::load(dir.path()).unwrap();
+        let first = ds.annotations[0].image_id;
+        for a in ds.annotations.iter_mut().filter(|a| a.image_id == first) {
+            a.score_only = true;
+        }
+        ds.save(dir.path()).unwrap();
+        let text = std::fs::read_to_string(dir.path().join("annotations.json")).unwrap();
+        assert!(text.contains("\"score_only\":true"));
+        let set = TrainSet::from_coco(dir.path()).unwrap();
+        let i = (first - 1) as usize;
+        assert!(set.image(i).objects.iter().all(|o| o.score_only));
+        assert!(set.image(1 - i).objects.iter().all(|o| !o.score_only));
     }
 
     #[test]

@@ -13,6 +13,7 @@ pub mod loss;
 pub mod net;
 pub mod proposals;
 pub mod runtime;
+pub mod soup;
 #[cfg(feature = "tch")]
 pub mod torch_train;
 pub mod train;

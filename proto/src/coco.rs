@@ -147,6 +147,16 @@ pub struct CocoAnnotation {
     /// Which object this is (commonfate extra, from the simulator).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub object_id: Option<u32>,
+    /// The segmentation is not this object's mask, only where it is (commonfate extra): a
+    /// pick that pushed the object with an empty gripper, whose difference shows slivers of
+    /// it at two poses. Training takes its window as a score-head positive and never as a
+    /// mask target. Tools that do not know the field read an ordinary annotation.
+    #[serde(default, skip_serializing_if = "is_false")]
+    pub score_only: bool,
+}
+
+fn is_false(b: &bool) -> bool {
+    !*b
 }
 
 /// One category.
@@ -197,6 +207,7 @@ impl CocoAnnotation {
             bbox: mask.bbox().unwrap_or([0.0; 4]),
             iscrowd: 0,
             object_id: None,
+            score_only: false,
         }
     }
 

@@ -291,10 +291,16 @@ pub struct InteractionMeta {
     pub started_at_ms: u64,
     /// When it ended (last capture), unix ms.
     pub finished_at_ms: u64,
-    /// Scene tags, e.g. `background` -> `wood-03`.
+    /// Scene tags, e.g. `background` -> `wood-03`. The labeler reads one:
+    /// [`GRIPPER_HOLDING_TAG`].
     #[serde(default)]
     pub tags: BTreeMap<String, String>,
 }
+
+/// Tag in which a robot reports whether its gripper held something after the pick (`true`
+/// or `false`). A pick that moved something with an empty gripper pushed it: the server does
+/// not take its difference for the object's mask. Robots without the sensor leave it out.
+pub const GRIPPER_HOLDING_TAG: &str = "gripper_holding";
 
 impl InteractionMeta {
     /// Checks ids, camera list, finite numbers and time order.
@@ -380,6 +386,10 @@ pub struct Label {
     /// The extracted mask (full image), when one was found.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub mask: Option<Rle>,
+    /// Why the labeler decided so: `moved`, `no_change`, `too_small`, `scene_change`, or
+    /// `not_held` (a positive pick whose gripper held nothing: a push, score positive only).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub reason: Option<String>,
 }
 
 /// The labels of one camera of an interaction.
@@ -674,11 +684,13 @@ mod tests {
                     positive: true,
                     mask_area: 1500,
                     mask: Some(Rle::empty(4, 4)),
+                    reason: Some("moved".into()),
                 },
                 place: Label {
                     positive: false,
                     mask_area: 0,
                     mask: None,
+                    reason: None,
                 },
             }],
         };

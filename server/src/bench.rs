@@ -103,7 +103,7 @@ async fn bench(args: BenchIngestArgs) -> anyhow::Result<()> {
     let t0 = Instant::now();
     for _ in 0..reps {
         for (b, l, a, pick, place) in &decoded {
-            std::hint::black_box(label_camera(b, l, a, *pick, *place, &cfg));
+            std::hint::black_box(label_camera(b, l, a, *pick, *place, None, &cfg));
         }
     }
     let label_ms = t0.elapsed().as_secs_f64() * 1000.0 / (reps * decoded.len()) as f64;

@@ -280,6 +280,7 @@ impl Parsed {
     pub fn label(self, limits: &IngestLimits, cfg: &LabelConfig) -> Result<Prepared, IngestError> {
         let labeler = cfg.fingerprint();
         let scales = label::negatives::view_scales(&self.meta);
+        let holding = label::gripper_holding(&self.meta.tags);
         let mut views = Vec::with_capacity(self.images.len());
         let mut blobs = Vec::new();
         let mut label_seconds = Vec::with_capacity(self.images.len());
@@ -317,6 +318,7 @@ impl Parsed {
                 &decoded[2],
                 cam.pick_px,
                 cam.place_px,
+                holding,
                 &view_cfg,
             );
             label_seconds.push(t0.elapsed().as_secs_f64());
@@ -396,10 +398,7 @@ fn stored_label(
     h: u32,
     labeler: &str,
 ) -> (NewLabel, Option<(String, Bytes)>) {
-    let reason = serde_json::to_value(ex.reason)
-        .ok()
-        .and_then(|v| v.as_str().map(str::to_string))
-        .unwrap_or_default();
+    let reason = ex.reason.as_str().to_string();
     let (bbox, rle, blob) = if ex.area > 0 {
         assert_eq!(
             (ex.mask.width(), ex.mask.height()),

@@ -35,7 +35,7 @@ use commonfate_proto::coco::CocoDataset;
 use commonfate_proto::mask::Mask;
 
 use crate::config::ServerConfig;
-use crate::label::Outcome;
+use crate::label::{Outcome, Reason};
 use crate::models::{Registration, Registry};
 use crate::store::{ExampleFilter, ModelSource, NewTrainingRun, RunState, Store};
 
@@ -402,11 +402,15 @@ impl Scheduler {
                 let rle = r.label.rle.as_ref().context("positive without a mask")?;
                 let mask =
                     Mask::from_rle(rle).with_context(|| format!("mask of label {}", r.label.id))?;
-                images.push(TrainImage::new(
+                let mut image = TrainImage::new(
                     format!("label-{}", r.label.id),
                     rgb,
                     std::slice::from_ref(&mask),
-                ));
+                );
+                if r.label.reason == Reason::NotHeld.as_str() {
+                    image = image.score_only();
+                }
+                images.push(image);
             }
             let set = TrainSet::from_images("interaction store", images);
             let mut replay: Option<TrainSet> = None;

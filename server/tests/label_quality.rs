@@ -89,7 +89,8 @@ fn frame_difference_labels_match_the_simulator() {
             place_px[0].clamp(0.0, w - 1.0),
             place_px[1].clamp(0.0, h - 1.0),
         ];
-        let [pick_ex, place_ex] = label_camera(&before, &lifted, &after, pick_px, place_px, &cfg);
+        let [pick_ex, place_ex] =
+            label_camera(&before, &lifted, &after, pick_px, place_px, None, &cfg);
         let row = table.entry(name(&report.outcome)).or_default();
         match pick_ex.outcome {
             Outcome::Positive => row.positive += 1,

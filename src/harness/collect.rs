@@ -13,7 +13,6 @@
 //! image the objects it holds that no label names (the "unlabelled objects" of the paper's
 //! setup), so the share of random negatives that land on one can be measured.
 
-use std::collections::BTreeMap;
 use std::path::Path;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::Instant;
@@ -26,7 +25,9 @@ use commonfate_proto::coco::BackgroundWindow;
 use commonfate_proto::mask::Mask;
 use commonfate_proto::wire::{CameraMeta, InteractionMeta};
 use commonfate_server::label::negatives::{background_windows, view_scales};
-use commonfate_server::label::{ExampleKind, LabelConfig, Outcome, Reason, label_camera};
+use commonfate_server::label::{
+    ExampleKind, GRIPPER_HOLDING_TAG, LabelConfig, Outcome, Reason, gripper_holding, label_camera,
+};
 use commonfate_sim::WorldConfig;
 use commonfate_worker::daemon::clamp_px;
 use commonfate_worker::policy::{self, PickSource, PolicyConfig};
@@ -168,6 +169,13 @@ pub struct CameraStats {
     pub pick_iou_sum: f64,
     /// Positive pick masks with a true mask to compare to.
     pub pick_iou_n: u64,
+    /// Positive picks of a push (the sim's `nudged`: the gripper stayed empty), which the
+    /// labeler marks `not_held` when it trusts the gripper.
+    pub pushed: u64,
+    /// Sum of their masks' IoU with the true mask of the object the sim pushed.
+    pub pushed_iou_sum: f64,
+    /// Pushed picks with a true mask to compare to.
+    pub pushed_iou_n: u64,
     /// Background windows written.
     pub backgrounds: u64,
     /// Background windows whose centre lies on an object (a wrong negative).
@@ -188,6 +196,9 @@ impl CameraStats {
         self.place_positive += o.place_positive;
         self.pick_iou_sum += o.pick_iou_sum;
         self.pick_iou_n += o.pick_iou_n;
+        self.pushed += o.pushed;
+        self.pushed_iou_sum += o.pushed_iou_sum;
+        self.pushed_iou_n += o.pushed_iou_n;
         self.backgrounds += o.backgrounds;
         self.backgrounds_on_object += o.backgrounds_on_object;
         self.candidates += o.candidates;
@@ -436,6 +447,10 @@ fn collect_one(
             }
             _ => None,
         };
+        let pushed_id: Option<u32> = match feedback.tags.get("sim_outcome").map(String::as_str) {
+            Some("nudged") => feedback.tags.get("sim_object").and_then(|o| o.parse().ok()),
+            _ => None,
+        };
         out.stats.interactions += 1;
         out.stats.carried += u64::from(carried_id.is_some());
         let (model_version, hypothesis) = match plan.source {
@@ -467,10 +482,16 @@ fn collect_one(
             gripper_angle_rad: plan.gripper_angle_px,
             started_at_ms: 0,
             finished_at_ms: 0,
-            tags: BTreeMap::new(),
+            // What the worker reports of the pick (the labeler reads the gripper feedback).
+            tags: feedback
+                .holding
+                .map(|h| (GRIPPER_HOLDING_TAG.to_string(), h.to_string()))
+                .into_iter()
+                .collect(),
         };
-        // Labelled as the server labels an upload (per-camera rule included).
+        // Labelled as the server labels an upload (per-camera rule and gripper included).
         let scales = view_scales(&meta);
+        let holding = gripper_holding(&meta.tags);
         let mut facts = Vec::with_capacity(2 * opts.cameras);
         let mut examples = Vec::with_capacity(opts.cameras);
         for (c, cm) in meta.cameras.iter().enumerate() {
@@ -483,6 +504,7 @@ fn collect_one(
                 &after[c],
                 cm.pick_px,
                 cm.place_px,
+                holding,
                 &cfg,
             );
             facts.extend(ex.iter().map(|e| (e.kind, e.outcome, e.reason)));
@@ -519,6 +541,19 @@ fn collect_one(
             let st = &mut out.stats.cameras[c];
             st.carried += u64::from(carried_id.is_some());
             for e in ex {
+                // A positive pick of a push, whether or not the labeler marks it `not_held`.
+                if e.kind == ExampleKind::Pick
+                    && e.outcome == Outcome::Positive
+                    && pushed_id.is_some()
+                {
+                    st.pushed += 1;
+                    if let Some(id) = pushed_id
+                        && let Some((_, m)) = truth_before[c].iter().find(|(o, _)| *o == id)
+                    {
+                        st.pushed_iou_sum += iou(&e.mask, m);
+                        st.pushed_iou_n += 1;
+                    }
+                }
                 if e.outcome != Outcome::Positive {
                     continue;
                 }
@@ -559,13 +594,18 @@ fn collect_one(
                     .filter(|(id, _)| Some(*id) != named)
                     .filter_map(|(_, m)| Instance::from_mask(m))
                     .collect();
+                let image = TrainImage::new(
+                    format!("fast-{k}-{i:07}-c{c}-{}", e.kind.as_str()),
+                    img.clone(),
+                    std::slice::from_ref(&mask),
+                );
                 positives.push(
                     Positive {
-                        image: TrainImage::new(
-                            format!("fast-{k}-{i:07}-c{c}-{}", e.kind.as_str()),
-                            img.clone(),
-                            std::slice::from_ref(&mask),
-                        ),
+                        image: if e.reason == Reason::NotHeld {
+                            image.score_only()
+                        } else {
+                            image
+                        },
                         unlabelled,
                     },
                     &mut keep_rng,

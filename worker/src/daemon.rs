@@ -537,7 +537,10 @@ impl<R: Robot> Daemon<R> {
             if explored { "explore" } else { "hypothesis" }.into(),
         );
         if let Some(h) = feedback.holding {
-            tags.insert("gripper_holding".into(), h.to_string());
+            tags.insert(
+                commonfate_proto::wire::GRIPPER_HOLDING_TAG.into(),
+                h.to_string(),
+            );
         }
         let (model_version, hypothesis) = match plan.source {
             PickSource::Hypothesis {

@@ -14,7 +14,7 @@ use utoipa::IntoParams;
 use crate::error::ApiError;
 use crate::http::auth::ReadAccess;
 use crate::http::{AppState, ErrorDoc};
-use crate::label::{ExampleKind, Outcome};
+use crate::label::{ExampleKind, Outcome, Reason};
 use crate::store::{ExampleFilter, ExampleRow};
 
 /// Routes of this resource.
@@ -125,6 +125,7 @@ pub fn build_dataset(
                 bbox,
                 iscrowd: 0,
                 object_id: None,
+                score_only: r.label.reason == Reason::NotHeld.as_str(),
             });
         }
     }

@@ -165,6 +165,9 @@ pub struct LabelDoc {
     /// COCO RLE `{size:[h,w], counts}`, when a component was found.
     #[schema(value_type = Option<Object>)]
     pub mask: Option<serde_json::Value>,
+    /// Why: `moved`, `no_change`, `too_small`, `scene_change`, or `not_held` (a positive
+    /// pick whose gripper held nothing: a push, a score positive without a mask target).
+    pub reason: Option<String>,
 }
 
 struct BearerScheme;

@@ -27,12 +27,20 @@ pub(crate) struct TestApp {
 
 impl TestApp {
     pub(crate) async fn new(tweak: impl FnOnce(&mut ServerConfig)) -> TestApp {
+        Self::with_labeler(tweak, LabelConfig::default()).await
+    }
+
+    /// A server whose labeler has `labels`.
+    pub(crate) async fn with_labeler(
+        tweak: impl FnOnce(&mut ServerConfig),
+        labels: LabelConfig,
+    ) -> TestApp {
         let dir = tempfile::tempdir().unwrap();
         let mut cfg = ServerConfig::defaults(dir.path());
         tweak(&mut cfg);
         let store = Store::open(dir.path()).await.unwrap();
         TestApp {
-            state: AppState::new(store, cfg, LabelConfig::default()),
+            state: AppState::new(store, cfg, labels),
             _dir: dir,
         }
     }
@@ -238,6 +246,64 @@ async fn list_filters_cursor_and_dataset() {
         let p = commonfate_proto::coco::CocoDataset::image_path(out.path(), im);
         assert_eq!(image::open(&p).unwrap().width(), W);
     }
+}
+
+#[tokio::test]
+async fn a_push_with_an_empty_gripper_is_exported_as_a_score_only_positive() {
+    let trusting = LabelConfig {
+        trust_gripper: true,
+        ..LabelConfig::default()
+    };
+    let app = TestApp::with_labeler(|_| {}, trusting).await;
+    for (seed, holding) in [(1, "true"), (2, "false")] {
+        let mut s = synth(seed);
+        s.meta.idempotency_key = format!("held-{holding}");
+        s.meta.tags.insert(
+            commonfate_proto::wire::GRIPPER_HOLDING_TAG.into(),
+            holding.into(),
+        );
+        let (st, rec) = app.post_parts(&s.parts(), None).await;
+        assert_eq!(st, StatusCode::CREATED, "{rec}");
+        assert_eq!(rec["labels"][0]["pick"]["positive"], true, "{rec}");
+        let reason = if holding == "true" {
+            "moved"
+        } else {
+            "not_held"
+        };
+        assert_eq!(rec["labels"][0]["pick"]["reason"], reason, "{rec}");
+    }
+    let (_, body, _) = app.get("/dataset/coco?camera=0&kind=pick").await;
+    let ds: commonfate_proto::coco::CocoDataset = serde_json::from_slice(&body).unwrap();
+    assert_eq!(ds.annotations.len(), 2);
+    let flags: Vec<bool> = ds.annotations.iter().map(|a| a.score_only).collect();
+    assert_eq!(flags, [false, true], "only the push is score-only");
+    // `export` writes the flag, and `train --coco` reads the push as a score positive only.
+    let out = tempfile::tempdir().unwrap();
+    let sel = crate::http::dataset::CocoSelection {
+        camera: Some(0),
+        kind: Some(crate::label::ExampleKind::Pick),
+        ..Default::default()
+    };
+    crate::export::export_coco(&app.state.store, out.path(), &sel)
+        .await
+        .unwrap();
+    use commonfate_model::data::Dataset;
+    let set = commonfate_model::data::TrainSet::from_coco(out.path()).unwrap();
+    let score_only: Vec<bool> = (0..set.len())
+        .flat_map(|i| set.image(i).objects.iter().map(|o| o.score_only))
+        .collect();
+    assert_eq!(score_only, [false, true]);
+
+    // The default labeler ignores the tag: the same push is an ordinary positive.
+    let plain = TestApp::new(|_| {}).await;
+    let mut s = synth(2);
+    s.meta.tags.insert(
+        commonfate_proto::wire::GRIPPER_HOLDING_TAG.into(),
+        "false".into(),
+    );
+    let (st, rec) = plain.post_parts(&s.parts(), None).await;
+    assert_eq!(st, StatusCode::CREATED, "{rec}");
+    assert_eq!(rec["labels"][0]["pick"]["reason"], "moved", "{rec}");
 }
 
 #[tokio::test]

@@ -28,7 +28,12 @@
 //!    within `max_point_distance` pixels, else none;
 //! 7. **hole filling** of that component (`fill_holes`);
 //! 8. **size test**: area > `min_area` ⇒ positive, and a component above `max_area_fraction` of
-//!    the window is treated as a scene-wide change (lighting, camera knock) ⇒ negative.
+//!    the window is treated as a scene-wide change (lighting, camera knock) ⇒ negative;
+//! 9. **gripper feedback** (`trust_gripper`, off by default): when the robot reported that the gripper held
+//!    nothing after the pick (the `gripper_holding` tag is `false`), a positive pick gets
+//!    [`Reason::NotHeld`]. Something moved, so an object is there, but jaws that closed
+//!    beside it pushed it: the difference shows the object at two nearby poses (slivers of
+//!    it), not its mask. Training takes such a positive's window for the score head only.
 
 pub mod morph;
 pub mod negatives;
@@ -37,6 +42,7 @@ use image::RgbImage;
 use serde::{Deserialize, Serialize};
 
 use commonfate_proto::mask::Mask;
+pub use commonfate_proto::wire::GRIPPER_HOLDING_TAG;
 
 /// Parameters of every labeling step; defaults follow the paper where it gives numbers.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -80,6 +86,12 @@ pub struct LabelConfig {
     /// object at half the size needs a quarter of the pixels. `min_area` holds for the
     /// segmented camera.
     pub scale_min_area: bool,
+    /// Take the robot's gripper feedback: a positive pick after which the gripper held
+    /// nothing (`gripper_holding` = `false`) is a score positive without a mask target
+    /// ([`Reason::NotHeld`]). Off by default: on the sim's demo it did not raise test AP
+    /// (docs/results.md, "Pushes as score-only positives"). Robots that do not report the
+    /// tag are labelled by the difference alone either way.
+    pub trust_gripper: bool,
 }
 
 impl Default for LabelConfig {
@@ -102,6 +114,7 @@ impl Default for LabelConfig {
             fill_holes: true,
             max_area_fraction: 0.6,
             scale_min_area: true,
+            trust_gripper: false,
         }
     }
 }
@@ -257,11 +270,25 @@ impl std::str::FromStr for Reason {
             "no_change" => Ok(Reason::NoChange),
             "too_small" => Ok(Reason::TooSmall),
             "scene_change" => Ok(Reason::SceneChange),
+            "not_held" => Ok(Reason::NotHeld),
             o => Err(UnknownName {
                 field: "reason",
-                expected: "moved, no_change, too_small or scene_change",
+                expected: "moved, no_change, too_small, scene_change or not_held",
                 got: o.into(),
             }),
+        }
+    }
+}
+
+impl Reason {
+    /// snake_case name used in the store and the API.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Reason::Moved => "moved",
+            Reason::NoChange => "no_change",
+            Reason::TooSmall => "too_small",
+            Reason::SceneChange => "scene_change",
+            Reason::NotHeld => "not_held",
         }
     }
 }
@@ -278,6 +305,10 @@ pub enum Reason {
     TooSmall,
     /// The component covered more than `max_area_fraction` of the window.
     SceneChange,
+    /// A positive pick after which the robot reported an empty gripper: the object was
+    /// pushed, not lifted, and the mask is slivers of it (see `trust_gripper`). Its window
+    /// is a score positive; its mask is no training target.
+    NotHeld,
 }
 
 /// The result of labeling one example.
@@ -511,18 +542,35 @@ fn histogram_median(hist: &[u32], n: usize) -> usize {
     hist.len() - 1
 }
 
+/// The gripper feedback of an interaction's tags: `Some(true)` / `Some(false)` for the tag's
+/// `true` / `false`, `None` when it is absent or anything else (a robot without the sensor).
+pub fn gripper_holding(tags: &std::collections::BTreeMap<String, String>) -> Option<bool> {
+    match tags.get(GRIPPER_HOLDING_TAG).map(String::as_str) {
+        Some("true") => Some(true),
+        Some("false") => Some(false),
+        _ => None,
+    }
+}
+
 /// Both examples of one camera: pick (`before` vs `lifted` at `pick`) and place (`lifted` vs
-/// `after` at `place`).
+/// `after` at `place`). `holding` is the gripper feedback ([`gripper_holding`]); with
+/// `trust_gripper`, a positive pick after which the gripper held nothing becomes
+/// [`Reason::NotHeld`].
 pub fn label_camera(
     before: &RgbImage,
     lifted: &RgbImage,
     after: &RgbImage,
     pick: [f64; 2],
     place: [f64; 2],
+    holding: Option<bool>,
     cfg: &LabelConfig,
 ) -> [Example; 2] {
+    let mut pick = label_pair(before, lifted, pick, ExampleKind::Pick, cfg);
+    if cfg.trust_gripper && holding == Some(false) && pick.outcome == Outcome::Positive {
+        pick.reason = Reason::NotHeld;
+    }
     [
-        label_pair(before, lifted, pick, ExampleKind::Pick, cfg),
+        pick,
         label_pair(lifted, after, place, ExampleKind::Place, cfg),
     ]
 }
@@ -533,6 +581,7 @@ mod tests {
     use image::Rgb;
     use rand::{Rng, SeedableRng};
     use rand_chacha::ChaCha8Rng;
+    use std::collections::BTreeMap;
 
     fn noisy_scene(w: u32, h: u32, sigma: f64, rng: &mut ChaCha8Rng) -> RgbImage {
         RgbImage::from_fn(w, h, |x, y| {
@@ -719,6 +768,7 @@ mod tests {
             &after,
             [100.0, 100.0],
             [300.0, 250.0],
+            Some(true),
             &LabelConfig::default(),
         );
         assert_eq!(pick.outcome, Outcome::Positive);
@@ -726,6 +776,74 @@ mod tests {
         assert_eq!(place.kind, ExampleKind::Place);
         assert!((place.area as f64 - placed as f64).abs() / (placed as f64) < 0.05);
         assert!(place.mask.get(300, 250) && !place.mask.get(100, 100));
+    }
+
+    #[test]
+    fn a_push_reported_by_an_empty_gripper_is_a_positive_without_a_mask() {
+        // The jaws closed beside the disc and pushed it 12 px: the difference is two slivers
+        // of the disc, big enough to pass the area rule.
+        let mut rng = ChaCha8Rng::seed_from_u64(8);
+        let bg = noisy_scene(430, 350, 2.0, &mut rng);
+        let mut before = bg.clone();
+        draw_disc(&mut before, 100.0, 100.0, 30.0, [30, 30, 220]);
+        let mut lifted = renoise(&bg, 2.0, &mut rng);
+        draw_disc(&mut lifted, 112.0, 100.0, 30.0, [30, 30, 220]);
+        let after = renoise(&lifted, 2.0, &mut rng);
+        let label = |holding, trust_gripper| {
+            let cfg = LabelConfig {
+                min_area: 300,
+                trust_gripper,
+                ..LabelConfig::default()
+            };
+            label_camera(
+                &before,
+                &lifted,
+                &after,
+                [100.0, 100.0],
+                [300.0, 250.0],
+                holding,
+                &cfg,
+            )
+        };
+        let [by_difference, place] = label(None, true);
+        assert_eq!(
+            (by_difference.outcome, by_difference.reason),
+            (Outcome::Positive, Reason::Moved),
+            "without feedback the push passes as an object"
+        );
+        assert_eq!(place.outcome, Outcome::Negative);
+        let [pushed, place] = label(Some(false), true);
+        assert_eq!(
+            (pushed.outcome, pushed.reason),
+            (Outcome::Positive, Reason::NotHeld)
+        );
+        assert_eq!(
+            pushed.area, by_difference.area,
+            "the window keeps the difference's box"
+        );
+        assert_eq!(place.reason, Reason::NoChange);
+        // A held object, or a labeler told not to trust the gripper, keeps the mask.
+        assert_eq!(label(Some(true), true)[0].reason, Reason::Moved);
+        assert_eq!(label(Some(false), false)[0].reason, Reason::Moved);
+    }
+
+    #[test]
+    fn the_gripper_tag_is_read_strictly() {
+        let tags = |v: &str| BTreeMap::from([(GRIPPER_HOLDING_TAG.to_string(), v.to_string())]);
+        assert_eq!(gripper_holding(&tags("true")), Some(true));
+        assert_eq!(gripper_holding(&tags("false")), Some(false));
+        assert_eq!(gripper_holding(&tags("maybe")), None);
+        assert_eq!(gripper_holding(&BTreeMap::new()), None);
+        for r in [
+            Reason::Moved,
+            Reason::NoChange,
+            Reason::TooSmall,
+            Reason::SceneChange,
+            Reason::NotHeld,
+        ] {
+            assert_eq!(serde_json::to_value(r).unwrap(), r.as_str());
+            assert_eq!(r.as_str().parse::<Reason>(), Ok(r));
+        }
     }
 
     #[test]

@@ -217,6 +217,9 @@ mod tests {
         // A pick that touched something (a change too small to be an object) is no negative.
         let touched = (ExampleKind::Pick, Outcome::Negative, Reason::TooSmall);
         assert!(background_windows(&meta(Some(hyp())), &[NOTHING, touched]).is_empty());
+        // Nor is a pick that pushed something with an empty gripper (a score positive).
+        let pushed = (ExampleKind::Pick, Outcome::Positive, Reason::NotHeld);
+        assert!(background_windows(&meta(Some(hyp())), &[pushed, PLACE_NOTHING]).is_empty());
         // A small change at the place says nothing about the pick.
         let place_small = (ExampleKind::Place, Outcome::Negative, Reason::TooSmall);
         assert_eq!(

@@ -431,6 +431,7 @@ impl Store {
                 positive: l.outcome == Outcome::Positive,
                 mask_area: l.area,
                 mask: l.rle.clone(),
+                reason: Some(l.reason.clone()),
             };
             let pos = rec.labels.iter().position(|c| c.camera == l.camera);
             let idx = match pos {
@@ -440,6 +441,7 @@ impl Store {
                         positive: false,
                         mask_area: 0,
                         mask: None,
+                        reason: None,
                     };
                     rec.labels.push(CameraLabels {
                         camera: l.camera,
