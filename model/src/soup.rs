@@ -12,7 +12,9 @@ use serde::{Deserialize, Serialize};
 
 use crate::error::ModelError;
 use crate::net::Net;
-use crate::train::{DataManifest, TrainConfig, load_config, load_net, save_model_dir};
+use crate::train::{
+    DataManifest, TrainConfig, load_config, load_net, read_json, save_model_dir, write_json,
+};
 
 /// File of an averaged model directory that names the models it averages.
 pub const SOURCES_FILE: &str = "averaged.json";
@@ -149,27 +151,14 @@ pub fn average_dirs(sources: &[PathBuf], out: &Path) -> Result<(), ModelError> {
         .map(|d| load_net(d, &device))
         .collect::<Result<Vec<_>, _>>()?;
     let net = average(nets)?;
-    let train: TrainConfig = read(&first.join(crate::train::files::TRAIN))?;
+    let train: TrainConfig = read_json(&first.join(crate::train::files::TRAIN))?;
     let last = sources.last().expect("not empty");
-    let manifest: DataManifest = read(&last.join(crate::train::files::DATA))?;
+    let manifest: DataManifest = read_json(&last.join(crate::train::files::DATA))?;
     save_model_dir(out, &net, &train, &manifest, &[])?;
     let record = Averaged {
         sources: sources.to_vec(),
     };
-    let path = out.join(SOURCES_FILE);
-    let text = serde_json::to_string_pretty(&record).map_err(|e| ModelError::Json {
-        path: path.clone(),
-        source: e,
-    })?;
-    std::fs::write(&path, text + "\n").map_err(|e| ModelError::io(&path, e))
-}
-
-fn read<T: for<'de> Deserialize<'de>>(path: &Path) -> Result<T, ModelError> {
-    let text = std::fs::read_to_string(path).map_err(|e| ModelError::io(path, e))?;
-    serde_json::from_str(&text).map_err(|e| ModelError::Json {
-        path: path.into(),
-        source: e,
-    })
+    write_json(&out.join(SOURCES_FILE), &record)
 }
 
 /// Average the weights of several model directories of one network configuration (versions

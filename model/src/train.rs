@@ -406,7 +406,7 @@ pub struct TrainReport {
     pub parameters: usize,
 }
 
-fn write_json<T: Serialize>(path: &Path, value: &T) -> Result<(), ModelError> {
+pub(crate) fn write_json<T: Serialize>(path: &Path, value: &T) -> Result<(), ModelError> {
     let text = serde_json::to_string_pretty(value).map_err(|e| ModelError::Json {
         path: path.into(),
         source: e,
@@ -414,7 +414,7 @@ fn write_json<T: Serialize>(path: &Path, value: &T) -> Result<(), ModelError> {
     std::fs::write(path, text + "\n").map_err(|e| ModelError::io(path, e))
 }
 
-fn read_json<T: for<'de> Deserialize<'de>>(path: &Path) -> Result<T, ModelError> {
+pub(crate) fn read_json<T: for<'de> Deserialize<'de>>(path: &Path) -> Result<T, ModelError> {
     let text = std::fs::read_to_string(path).map_err(|e| ModelError::io(path, e))?;
     serde_json::from_str(&text).map_err(|e| ModelError::Json {
         path: path.into(),
