@@ -87,6 +87,11 @@ pub struct CurveArgs {
     /// Each robot's arena changes its background every this many interactions (0 = never).
     #[arg(long, default_value_t = WorldConfig::default().background_interval)]
     pub background_interval: u32,
+    /// Every this many interactions a person swaps the objects on each robot's arena for a
+    /// new draw of 4–8 training objects (0 = never: each robot keeps the 4–8 objects its
+    /// world was made with, a fraction of the 36).
+    #[arg(long, default_value_t = 0)]
+    pub object_interval: u32,
     /// Passive pretraining pairs (the first version).
     #[arg(long, default_value_t = 200)]
     pub passive: usize,
@@ -407,6 +412,7 @@ pub fn run(args: CurveArgs) -> anyhow::Result<()> {
         scales: (!args.policy_scales.is_empty()).then(|| args.policy_scales.clone()),
         world: WorldConfig {
             background_interval: args.background_interval,
+            object_interval: args.object_interval,
             ..WorldConfig::default()
         },
         // Each collection keeps no more than the pool can hold (memory stays bounded
@@ -769,7 +775,7 @@ fn write_outputs(
             "steps_per_interaction": args.steps_per_interaction, "min_steps": args.min_steps,
             "max_images": args.max_images, "max_backgrounds": args.max_backgrounds,
             "background_fraction": args.background_fraction, "workers": args.workers,
-            "policy_scales": args.policy_scales, "policy_windows": args.policy_windows, "background_interval": args.background_interval, "passive": args.passive,
+            "policy_scales": args.policy_scales, "policy_windows": args.policy_windows, "background_interval": args.background_interval, "object_interval": args.object_interval, "passive": args.passive,
             "passive_steps": args.passive_steps, "test_images": args.test_images,
             "val_images": args.val_images, "strong": !args.no_strong,
             "loss_seeds": args.loss_seeds, "ablate_windows": args.ablate_windows, "passive_budget": args.passive_budget,

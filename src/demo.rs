@@ -106,6 +106,11 @@ pub struct DemoArgs {
     /// Each robot's arena changes its background every this many interactions (0 = never).
     #[arg(long, default_value_t = WorldConfig::default().background_interval)]
     pub background_interval: u32,
+    /// Every this many interactions a person swaps the objects on each robot's arena for a
+    /// new draw of 4–8 training objects, so the robots handle all 36 training identities
+    /// in a run (0 = never: each robot keeps the 4–8 objects its world was made with).
+    #[arg(long, default_value_t = 100)]
+    pub object_interval: u32,
     /// The default since `--pause` exists; accepted for old scripts.
     #[arg(long, hide = true, conflicts_with = "pause")]
     pub no_pause: bool,
@@ -550,6 +555,7 @@ impl Robots {
         let segment = policy_query(args)?;
         let world = WorldConfig {
             background_interval: args.background_interval,
+            object_interval: args.object_interval,
             ..WorldConfig::default()
         };
         let (done_tx, done) = std::sync::mpsc::channel::<anyhow::Result<()>>();
@@ -792,6 +798,7 @@ fn finish(
             "passive": args.passive, "passive_steps": args.passive_steps,
             "policy_scales": args.policy_scales, "policy_windows": args.policy_windows,
             "background_interval": args.background_interval,
+            "object_interval": args.object_interval,
             "update_interval": args.update_interval, "train_steps": args.train_steps,
             "train_steps_per_interaction": args.train_steps_per_interaction,
             "replay_share": args.replay_share,

@@ -40,6 +40,10 @@ pub struct WorldConfig {
     pub reset_interval: u32,
     /// The background changes every this many interactions (0 = never).
     pub background_interval: u32,
+    /// Every this many interactions a person swaps the objects on the arena for a new
+    /// draw of `min_objects..=max_objects` identities of the split, at random free poses
+    /// (0 = never: the world keeps the objects it was made with).
+    pub object_interval: u32,
 }
 
 impl Default for WorldConfig {
@@ -54,6 +58,7 @@ impl Default for WorldConfig {
             max_objects: 8,
             reset_interval: 25,
             background_interval: 200,
+            object_interval: 0,
         }
     }
 }
@@ -160,6 +165,9 @@ pub struct Maintenance {
     pub reset: bool,
     /// The background was changed to this id.
     pub background: Option<u32>,
+    /// The objects were swapped for a new draw.
+    #[serde(default)]
+    pub objects_swapped: bool,
 }
 
 /// Counts of what really happened, for label-quality accounting.
@@ -218,10 +226,7 @@ impl World {
             objects: Vec::new(),
             light,
         };
-        let n = rng.random_range(config.min_objects..=config.max_objects);
-        let mut pool: Vec<u32> = object_ids(config.objects).collect();
-        pool.shuffle(&mut rng);
-        random_layout(&mut scene, &pool[..n], &mut rng);
+        draw_objects(&mut scene, &config, &mut rng);
         World {
             config,
             seed,
@@ -426,6 +431,14 @@ impl World {
                 m.background = Some(b);
             }
         }
+        let k = u64::from(self.config.object_interval);
+        if k > 0 && self.interactions > 0 && self.interactions.is_multiple_of(k) {
+            // Whatever the gripper still holds leaves with the rest.
+            self.held = None;
+            self.scene.objects.clear();
+            draw_objects(&mut self.scene, &self.config, &mut self.rng);
+            m.objects_swapped = true;
+        }
         self.maintained_at = self.interactions;
         m
     }
@@ -500,6 +513,15 @@ impl World {
         self.scene.background = id;
         Ok(())
     }
+}
+
+/// Lays out a new draw of `min_objects..=max_objects` distinct identities of the
+/// configured split on `scene` at random free poses.
+fn draw_objects(scene: &mut Scene, config: &WorldConfig, rng: &mut ChaCha8Rng) {
+    let n = rng.random_range(config.min_objects..=config.max_objects);
+    let mut pool: Vec<u32> = object_ids(config.objects).collect();
+    pool.shuffle(rng);
+    random_layout(scene, &pool[..n], rng);
 }
 
 #[cfg(test)]
@@ -628,6 +650,69 @@ mod tests {
         assert!(w.set_background(NUM_BACKGROUNDS).is_err());
         assert!(w.set_background(31).is_ok());
         assert_eq!(w.background(), 31);
+    }
+
+    #[test]
+    fn objects_are_swapped_every_interval_for_a_new_draw_of_the_split() {
+        let cfg = WorldConfig {
+            reset_interval: 0,
+            background_interval: 0,
+            object_interval: 4,
+            ..WorldConfig::default()
+        };
+        let mut w = World::new(cfg.clone(), 5);
+        let first: Vec<u32> = w.objects_arena().iter().map(|o| o.id).collect();
+        let mut seen: std::collections::BTreeSet<u32> = first.iter().copied().collect();
+        let mut swaps = 0;
+        for i in 1..=40u64 {
+            w.place(10.0, 10.0);
+            let before = w.objects_arena();
+            let m = w.maintain();
+            assert_eq!(m.objects_swapped, i % 4 == 0, "interaction {i}");
+            assert!(!w.maintain().objects_swapped, "a swap runs once");
+            let after = w.objects_arena();
+            if !m.objects_swapped {
+                assert_eq!(before, after, "between swaps nothing moves");
+                continue;
+            }
+            swaps += 1;
+            assert!((4..=8).contains(&after.len()), "{} objects", after.len());
+            for (k, a) in after.iter().enumerate() {
+                assert!(object_ids(Split::Train).any(|id| id == a.id), "{}", a.id);
+                assert!(a.inside_arena(0.0));
+                for b in &after[k + 1..] {
+                    assert_ne!(a.id, b.id, "identities are distinct");
+                    assert!(!a.overlaps(b));
+                }
+                seen.insert(a.id);
+            }
+        }
+        assert_eq!(swaps, 10);
+        assert!(
+            seen.len() > first.len() + 10,
+            "10 swaps showed only {} identities",
+            seen.len()
+        );
+        // The same seed swaps to the same objects; interval 0 never swaps.
+        let mut again = World::new(cfg.clone(), 5);
+        for _ in 0..40 {
+            again.place(10.0, 10.0);
+            again.maintain();
+        }
+        assert_eq!(again.objects_arena(), w.objects_arena());
+        let mut never = World::new(
+            WorldConfig {
+                object_interval: 0,
+                ..cfg
+            },
+            5,
+        );
+        for _ in 0..40 {
+            never.place(10.0, 10.0);
+            assert!(!never.maintain().objects_swapped);
+        }
+        let ids: Vec<u32> = never.objects_arena().iter().map(|o| o.id).collect();
+        assert_eq!(ids, first);
     }
 
     #[test]
