@@ -12,7 +12,7 @@ fn tiny_demo_finishes_and_writes_its_report() {
     let out = dir.path().join("demo");
     let mut child = Command::new(env!("CARGO_BIN_EXE_commonfate"))
         .args(["demo", "--interactions", "8", "--update-interval", "4"])
-        // Each robot's objects are swapped once.
+        // Each robot's objects are swapped at least once.
         .args(["--object-interval", "2"])
         .args([
             "--train-steps",
