@@ -98,6 +98,11 @@ pub struct CurveArgs {
     /// Passive pretraining steps.
     #[arg(long, default_value_t = 300)]
     pub passive_steps: usize,
+    /// Every this many passive pretraining pairs the mover swaps the arena's objects for a
+    /// new draw of 4–8 training objects (0 = never). The passive pairs compared with the
+    /// active loop at --passive-budget swap at --object-interval, as the robots do.
+    #[arg(long, default_value_t = 0)]
+    pub passive_object_interval: u32,
     /// Test images (test objects on test backgrounds).
     #[arg(long, default_value_t = 200)]
     pub test_images: usize,
@@ -372,6 +377,7 @@ pub fn run(args: CurveArgs) -> anyhow::Result<()> {
         &v0,
         &net,
         (args.passive, args.passive_steps),
+        args.passive_object_interval,
         MaskLoss::Ce,
         args.seed,
         &|n| crate::progress::say(&bar, format!("recording passive pair {n}")),
@@ -607,6 +613,7 @@ pub fn run(args: CurveArgs) -> anyhow::Result<()> {
             &commonfate_sim::passive::PassiveSpec {
                 count: pairs,
                 seed: args.seed + 500,
+                object_interval: args.object_interval,
                 ..Default::default()
             },
             &dir,
@@ -775,7 +782,7 @@ fn write_outputs(
             "steps_per_interaction": args.steps_per_interaction, "min_steps": args.min_steps,
             "max_images": args.max_images, "max_backgrounds": args.max_backgrounds,
             "background_fraction": args.background_fraction, "workers": args.workers,
-            "policy_scales": args.policy_scales, "policy_windows": args.policy_windows, "background_interval": args.background_interval, "object_interval": args.object_interval, "passive": args.passive,
+            "policy_scales": args.policy_scales, "policy_windows": args.policy_windows, "background_interval": args.background_interval, "object_interval": args.object_interval, "passive": args.passive, "passive_object_interval": args.passive_object_interval,
             "passive_steps": args.passive_steps, "test_images": args.test_images,
             "val_images": args.val_images, "strong": !args.no_strong,
             "loss_seeds": args.loss_seeds, "ablate_windows": args.ablate_windows, "passive_budget": args.passive_budget,

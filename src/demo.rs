@@ -49,6 +49,12 @@ pub struct DemoArgs {
     /// Training steps of passive pretraining.
     #[arg(long, default_value_t = 300)]
     pub passive_steps: usize,
+    /// Every this many passive pairs the mover swaps the arena's objects for a new draw of
+    /// 4–8 training objects, so pretraining sees most of the 36 training identities (0 =
+    /// never: the pairs only ever move the 4–8 objects of one world). Off by default: at 10,
+    /// over three seeds, it did not raise the last version's test AP (docs/results.md).
+    #[arg(long, default_value_t = 0)]
+    pub passive_object_interval: u32,
     /// Retrain every this many new interactions.
     #[arg(long, default_value_t = 400)]
     pub update_interval: u64,
@@ -325,6 +331,7 @@ pub fn pretrain_passive(
     model_dir: &Path,
     net_cfg: &commonfate_model::config::NetConfig,
     pairs: (usize, usize),
+    object_interval: u32,
     loss: commonfate_model::loss::MaskLoss,
     seed: u64,
     on_record: &dyn Fn(usize),
@@ -335,6 +342,7 @@ pub fn pretrain_passive(
         &PassiveSpec {
             count,
             seed,
+            object_interval,
             ..PassiveSpec::default()
         },
         passive_dir,
@@ -485,6 +493,7 @@ fn pretrain(args: &DemoArgs, ui: &Ui) -> anyhow::Result<PathBuf> {
         &model0,
         &net_cfg,
         (args.passive, args.passive_steps),
+        args.passive_object_interval,
         loss,
         args.seed,
         &|n| {
@@ -799,6 +808,7 @@ fn finish(
             "policy_scales": args.policy_scales, "policy_windows": args.policy_windows,
             "background_interval": args.background_interval,
             "object_interval": args.object_interval,
+            "passive_object_interval": args.passive_object_interval,
             "update_interval": args.update_interval, "train_steps": args.train_steps,
             "train_steps_per_interaction": args.train_steps_per_interaction,
             "replay_share": args.replay_share,

@@ -66,6 +66,10 @@ pub struct ExperimentsArgs {
     /// Passive pretraining steps (cross-entropy).
     #[arg(long, default_value_t = 300)]
     pub passive_steps: usize,
+    /// Every this many passive pretraining pairs the mover swaps the arena's objects for a
+    /// new draw of 4–8 training objects (0 = never).
+    #[arg(long, default_value_t = 0)]
+    pub passive_object_interval: u32,
     /// Training steps of every method after pretraining.
     #[arg(long, default_value_t = 250)]
     pub steps: usize,
@@ -262,6 +266,7 @@ pub fn run(args: ExperimentsArgs) -> anyhow::Result<()> {
             &passive,
             &net_cfg,
             (args.passive, args.passive_steps),
+            args.passive_object_interval,
             MaskLoss::Ce,
             seed,
             &|n| bar.set_message(format!("seed {seed}: recording passive pair {n}")),

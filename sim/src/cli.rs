@@ -60,6 +60,11 @@ pub struct PassiveArgs {
     /// Smallest motion component kept, pixels.
     #[arg(long, default_value_t = 150)]
     pub min_area: u64,
+    /// Every this many pairs the mover swaps the arena's objects for a new draw of 4–8
+    /// training objects, so the pairs cover all 36 training identities (0 = never: only
+    /// the world's first draw is ever moved).
+    #[arg(long, default_value_t = 0)]
+    pub object_interval: u32,
 }
 
 /// `sim dataset`.
@@ -191,6 +196,7 @@ pub fn run(args: SimArgs) -> Result<()> {
                 cameras: a.cameras,
                 threshold: a.threshold,
                 min_area: a.min_area,
+                object_interval: a.object_interval,
                 ..super::passive::PassiveSpec::default()
             };
             let bar = ProgressBar::new(a.count as u64);
@@ -203,11 +209,12 @@ pub fn run(args: SimArgs) -> Result<()> {
             let s = super::passive::record_passive(&spec, &a.out, &|n| bar.set_position(n as u64))?;
             bar.finish();
             eprintln!(
-                "wrote {}: {} images, {} motion components, {} pairs with nothing moved",
+                "wrote {}: {} images, {} motion components, {} pairs with nothing moved, {} object identities moved",
                 a.out.display(),
                 s.images,
                 s.annotations,
-                s.empty
+                s.empty,
+                s.identities
             );
             Ok(())
         }

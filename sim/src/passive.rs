@@ -34,6 +34,10 @@ pub struct PassiveSpec {
     pub min_area: u64,
     /// Components covering more than this fraction of the frame are dropped (lighting).
     pub max_area_frac: f64,
+    /// Every this many pairs the mover swaps the arena's objects for a new draw of the
+    /// training split ([`WorldConfig::object_interval`]; 0 = never: every pair moves one of
+    /// the 4–8 objects the world was made with).
+    pub object_interval: u32,
 }
 
 impl Default for PassiveSpec {
@@ -45,6 +49,7 @@ impl Default for PassiveSpec {
             threshold: 40,
             min_area: 150,
             max_area_frac: 0.2,
+            object_interval: 0,
         }
     }
 }
@@ -58,6 +63,8 @@ pub struct PassiveSummary {
     pub annotations: usize,
     /// Pairs where nothing moved enough to annotate.
     pub empty: usize,
+    /// Distinct object identities the mover moved.
+    pub identities: usize,
 }
 
 /// Pixels where any channel differs by more than `threshold`.
@@ -94,7 +101,10 @@ pub fn record_passive(
     }
     let images_dir = out.join("images");
     fs::create_dir_all(&images_dir).map_err(io(format!("creating {}", images_dir.display())))?;
-    let config = WorldConfig::default();
+    let config = WorldConfig {
+        object_interval: spec.object_interval,
+        ..WorldConfig::default()
+    };
     let mut world = World::try_new(config, spec.seed)?;
     let cameras = spec.cameras.min(world.num_cameras());
     let mut rng = ChaCha8Rng::seed_from_u64(spec.seed ^ 0x0070_6173_7369_7665);
@@ -104,9 +114,11 @@ pub fn record_passive(
         "generator": "commonfate sim passive",
         "seed": spec.seed,
         "threshold": spec.threshold,
+        "object_interval": spec.object_interval,
     }));
     let mut ann_id = 1u64;
     let mut empty = 0;
+    let mut moved = std::collections::BTreeSet::new();
     for i in 0..spec.count {
         world.maintain();
         let cam = i % cameras;
@@ -114,6 +126,7 @@ pub fn record_passive(
         let objects = world.objects_arena();
         if !objects.is_empty() {
             let o = &objects[rng.random_range(0..objects.len())];
+            moved.insert(o.id);
             let angle = o.angle + std::f64::consts::FRAC_PI_2;
             world.pick(o.x, o.y, angle);
             let (aw, ah) = (super::ARENA_W as f64, super::ARENA_H as f64);
@@ -166,6 +179,7 @@ pub fn record_passive(
         images: ds.images.len(),
         annotations: ds.annotations.len(),
         empty,
+        identities: moved.len(),
     })
 }
 
@@ -193,6 +207,32 @@ mod tests {
             record_passive(&spec, &out, &|_| {}).is_err(),
             "refuses to overwrite"
         );
+    }
+
+    #[test]
+    fn object_swaps_let_the_mover_handle_more_identities() {
+        let dir = tempfile::tempdir().unwrap();
+        let record = |object_interval, name: &str| {
+            let spec = PassiveSpec {
+                count: 40,
+                seed: 5,
+                cameras: 1,
+                object_interval,
+                ..PassiveSpec::default()
+            };
+            record_passive(&spec, &dir.path().join(name), &|_| {}).unwrap()
+        };
+        let fixed = record(0, "fixed");
+        let swapped = record(4, "swapped");
+        // Without swaps the mover only ever touches the world's first 4–8 objects.
+        assert!((1..=8).contains(&fixed.identities), "{fixed:?}");
+        // Ten draws of 4–8 from the 36 training objects cover far more of them.
+        assert!(swapped.identities > 12, "{swapped:?}");
+        assert_eq!(swapped.images, 40);
+        assert!(swapped.annotations >= 30, "{swapped:?}");
+        let ds = CocoDataset::load(&dir.path().join("swapped")).unwrap();
+        ds.validate().unwrap();
+        assert_eq!(ds.info.unwrap()["object_interval"], 4);
     }
 
     #[test]
