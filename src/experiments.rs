@@ -572,7 +572,8 @@ fn write_outputs(
     let report = ExperimentsReport {
         args: serde_json::json!({
             "seeds": args.seeds, "interactions": args.interactions, "workers": args.workers,
-            "passive": args.passive, "passive_steps": args.passive_steps, "steps": args.steps,
+            "passive": args.passive, "passive_steps": args.passive_steps,
+            "passive_object_interval": args.passive_object_interval, "steps": args.steps,
             "eval_images": args.eval_images, "preset": args.preset,
         }),
         machine: crate::demo::machine(),

@@ -61,8 +61,8 @@ pub struct PassiveArgs {
     #[arg(long, default_value_t = 150)]
     pub min_area: u64,
     /// Every this many pairs the mover swaps the arena's objects for a new draw of 4–8
-    /// training objects, so the pairs cover all 36 training identities (0 = never: only
-    /// the world's first draw is ever moved).
+    /// training objects, so the pairs cover most of the 36 training identities (0 = never:
+    /// only the world's first draw is ever moved).
     #[arg(long, default_value_t = 0)]
     pub object_interval: u32,
 }
