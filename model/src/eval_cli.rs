@@ -54,6 +54,10 @@ pub struct EvalArgs {
     /// Scales to scan, comma separated (default: the model's).
     #[arg(long, value_delimiter = ',')]
     pub scales: Option<Vec<f64>>,
+    /// Exponent of the mask's stability in a proposal's score, 0..=4 (0, the default: rank
+    /// by the score head alone, as DeepMask does).
+    #[arg(long, default_value_t = crate::proposals::DEFAULT_STABILITY_WEIGHT)]
+    pub stability_weight: f64,
     /// Threads of tract's matmul executor.
     #[arg(long, env = "COMMONFATE_TRACT_THREADS", default_value_t = 2)]
     pub threads: usize,
@@ -69,6 +73,7 @@ impl EvalArgs {
             mask_threshold: self.mask_threshold,
             max_area_frac: self.max_area_frac,
             scales: self.scales.clone(),
+            stability_weight: self.stability_weight,
             ..ProposalOptions::default()
         }
     }

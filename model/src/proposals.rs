@@ -17,8 +17,18 @@
 //! mask head in score order. Each M×M mask is upsampled bilinearly (on logits) to the window's
 //! footprint in the original image, thresholded, and kept unless empty, smaller than
 //! `min_area`, larger than `max_area_frac` of the image (the paper drops masks too large to
-//! be one object) or overlapping a higher-scored kept mask by more than `nms_iou`. Work stops
-//! as soon as `max` proposals are kept, so small `max` values skip most of the mask head.
+//! be one object) or overlapping a higher-scored kept mask by more than `nms_iou`.
+//!
+//! Ranking: a proposal's score is its window's object probability times its mask's
+//! *stability* raised to `stability_weight` (default 0: the window probability alone). Stability is the mask's area on the mask head's
+//! M×M grid with the logit threshold raised by [`STABILITY_MARGIN`] over its area with the
+//! threshold lowered by as much: 1 for a crisp mask, near 0 for a diffuse one (the stability
+//! score of Segment Anything, Kirillov et al. 2023). The score head alone may rank many
+//! windows on one object, and on background, above the only window on another object; the
+//! mask head's confidence can separate them. With a weight, every chosen window goes through
+//! the mask head and NMS runs in the combined order; at weight 0 the window score alone
+//! ranks (DeepMask's rule) and work stops as soon as `max` proposals are kept, so small
+//! `max` values skip most of the mask head.
 
 use std::path::Path;
 use std::time::Instant;
@@ -66,7 +76,23 @@ pub struct ProposalOptions {
     pub scales: Option<Vec<f64>>,
     /// Also compute each proposal's [`Proposal::embedding`].
     pub embed: bool,
+    /// Exponent of the mask's stability in a proposal's score, in [0, 4]; 0 ranks by the
+    /// window score alone.
+    pub stability_weight: f64,
 }
+
+/// Logit margin of the mask stability: the area above `threshold + margin` over the area
+/// above `threshold − margin` (in logits, so 1.0 compares p ≈ 0.73 with p ≈ 0.27 at the
+/// default threshold 0.5).
+pub const STABILITY_MARGIN: f32 = 1.0;
+
+/// Default [`ProposalOptions::stability_weight`]: the score head alone. Over four demo
+/// chains, ranking by stability at 0.5 raised the last version's test AP@0.3 in three, but
+/// lowered it for 10 of the 14 earlier versions (docs/results.md).
+pub const DEFAULT_STABILITY_WEIGHT: f64 = 0.0;
+
+/// Largest [`ProposalOptions::stability_weight`] (the bound `POST /segment` checks).
+pub use commonfate_proto::wire::MAX_STABILITY_WEIGHT;
 
 impl Default for ProposalOptions {
     fn default() -> Self {
@@ -83,6 +109,7 @@ impl Default for ProposalOptions {
             mask_batch: 32,
             scales: None,
             embed: false,
+            stability_weight: DEFAULT_STABILITY_WEIGHT,
         }
     }
 }
@@ -104,6 +131,11 @@ impl ProposalOptions {
         }
         if self.mask_batch == 0 {
             return bad("mask_batch must be positive");
+        }
+        if !(0.0..=MAX_STABILITY_WEIGHT).contains(&self.stability_weight) {
+            return Err(ProposalError::Options(format!(
+                "stability_weight must be in [0, {MAX_STABILITY_WEIGHT}]"
+            )));
         }
         if let Some(scales) = &self.scales
             && (scales.is_empty()
@@ -136,8 +168,11 @@ pub struct WindowInfo {
 pub struct Proposal {
     /// Full-image binary mask.
     pub mask: Mask,
-    /// The window score (sigmoid of the score logit).
+    /// The ranking score: the window's object probability (sigmoid of the score logit)
+    /// times [`Proposal::stability`] to the power [`ProposalOptions::stability_weight`].
     pub score: f32,
+    /// The mask's stability in [0, 1] (see the module documentation).
+    pub stability: f32,
     /// Tight COCO `[x, y, w, h]` of the mask.
     pub bbox: [f64; 4],
     /// Number of mask pixels.
@@ -401,8 +436,52 @@ fn top_candidates(mut all: Vec<Candidate>, n: usize) -> Vec<Candidate> {
 }
 
 /// Greedy mask-IoU NMS step: whether `mask` survives against the already kept masks.
-fn survives(mask: &LocalMask, kept: &[LocalMask], nms_iou: f64) -> bool {
-    kept.iter().all(|k| mask.iou(k) <= nms_iou)
+fn survives(mask: &LocalMask, kept: &[Ranked], nms_iou: f64) -> bool {
+    kept.iter().all(|k| mask.iou(&k.local) <= nms_iou)
+}
+
+/// Stability of one mask-head output (logits on its M×M grid): the share of the cells above
+/// `threshold − margin` that are also above `threshold + margin`; 0 when none is.
+pub fn mask_stability(logits: &[f32], threshold: f32, margin: f32) -> f32 {
+    let loose = logits.iter().filter(|&&l| l > threshold - margin).count();
+    if loose == 0 {
+        return 0.0;
+    }
+    let tight = logits.iter().filter(|&&l| l > threshold + margin).count();
+    tight as f32 / loose as f32
+}
+
+/// A proposal's ranking score from its window probability and mask stability.
+fn ranking_score(window_prob: f32, stability: f32, weight: f64) -> f32 {
+    if weight == 0.0 {
+        window_prob
+    } else {
+        window_prob * stability.max(0.0).powf(weight as f32)
+    }
+}
+
+/// A pasted mask waiting for NMS.
+struct Ranked {
+    local: LocalMask,
+    cand: Candidate,
+    info: WindowInfo,
+    stability: f32,
+    score: f32,
+}
+
+/// Greedy NMS over `ranked` in descending score (ties keep their order), up to `max`.
+fn nms_in_score_order(mut ranked: Vec<Ranked>, nms_iou: f64, max: usize) -> Vec<Ranked> {
+    ranked.sort_by(|a, b| b.score.total_cmp(&a.score));
+    let mut kept: Vec<Ranked> = Vec::new();
+    for r in ranked {
+        if kept.len() >= max {
+            break;
+        }
+        if survives(&r.local, &kept, nms_iou) {
+            kept.push(r);
+        }
+    }
+    kept
 }
 
 impl ProposalEngine {
@@ -528,10 +607,11 @@ impl ProposalEngine {
         let fine_per = f * m * m;
         let threshold = logit(options.mask_threshold);
         let image_area = f64::from(width) * f64::from(height);
-        let mut kept: Vec<LocalMask> = Vec::new();
-        let mut kept_info: Vec<(Candidate, WindowInfo)> = Vec::new();
+        let weight = options.stability_weight;
+        let mut ranked: Vec<Ranked> = Vec::new();
         'chunks: for chunk in candidates.chunks(options.mask_batch) {
-            if kept.len() >= options.max {
+            // At weight 0 the window order is final, so work stops once `max` are kept.
+            if weight == 0.0 && ranked.len() >= options.max {
                 break;
             }
             let t = Instant::now();
@@ -561,8 +641,9 @@ impl ProposalEngine {
             let t = Instant::now();
             for (n, cand) in chunk.iter().enumerate() {
                 let input = &inputs[cand.scale_ix];
+                let mask_logits = &logits[n * m * m..(n + 1) * m * m];
                 let Some(local) = paste(
-                    &logits[n * m * m..(n + 1) * m * m],
+                    mask_logits,
                     m,
                     cand,
                     input,
@@ -578,13 +659,19 @@ impl ProposalEngine {
                 {
                     continue;
                 }
-                if !survives(&local, &kept, options.nms_iou) {
+                let stability = mask_stability(mask_logits, threshold, STABILITY_MARGIN);
+                let score = ranking_score(sigmoid(cand.logit), stability, weight);
+                if weight == 0.0 && !survives(&local, &ranked, options.nms_iou) {
                     continue;
                 }
-                let info = window_info(cand, input, g.window);
-                kept.push(local);
-                kept_info.push((*cand, info));
-                if kept.len() >= options.max {
+                ranked.push(Ranked {
+                    info: window_info(cand, input, g.window),
+                    local,
+                    cand: *cand,
+                    stability,
+                    score,
+                });
+                if weight == 0.0 && ranked.len() >= options.max {
                     timings.paste_nms_ms += ms(t);
                     break 'chunks;
                 }
@@ -593,20 +680,24 @@ impl ProposalEngine {
         }
 
         let t = Instant::now();
-        let proposals = kept
+        if weight > 0.0 {
+            ranked = nms_in_score_order(ranked, options.nms_iou, options.max);
+        }
+        let proposals = ranked
             .iter()
-            .zip(kept_info)
-            .map(|(local, (cand, window))| {
+            .map(|r| {
+                let (local, cand) = (&r.local, &r.cand);
                 let [x0, y0, x1, y1] = local.bounds;
                 let embedding = options
                     .embed
                     .then(|| embed(local, &outputs[cand.scale_ix], &inputs[cand.scale_ix]));
                 Proposal {
                     mask: local.to_mask(width, height),
-                    score: sigmoid(cand.logit),
+                    score: r.score,
+                    stability: r.stability,
                     bbox: [x0 as f64, y0 as f64, (x1 - x0) as f64, (y1 - y0) as f64],
                     area: local.area,
-                    window,
+                    window: r.info.clone(),
                     embedding,
                 }
             })
@@ -948,14 +1039,82 @@ mod tests {
         assert!(paste(&left_on, m, &off, &input, 32, 64, 40, 0.0).is_none());
     }
 
+    fn ranked(local: LocalMask, score: f32) -> Ranked {
+        Ranked {
+            local,
+            cand: Candidate {
+                logit: 0.0,
+                scale_ix: 0,
+                row: 0,
+                col: 0,
+            },
+            info: WindowInfo {
+                scale: 1.0,
+                row: 0,
+                col: 0,
+                rect: [0.0; 4],
+            },
+            stability: 1.0,
+            score,
+        }
+    }
+
     #[test]
     fn nms_drops_overlapping_masks_only() {
         let a = local(0, 0, 20, 20, |_, _| true);
         let b = local(2, 0, 20, 20, |_, _| true);
         let c = local(30, 30, 10, 10, |_, _| true);
-        assert!(!survives(&b, std::slice::from_ref(&a), 0.5));
-        assert!(survives(&b, std::slice::from_ref(&a), 0.9));
-        assert!(survives(&c, &[a, b], 0.0));
+        let kept_a = [ranked(a.clone(), 1.0)];
+        assert!(!survives(&b, &kept_a, 0.5));
+        assert!(survives(&b, &kept_a, 0.9));
+        assert!(survives(&c, &[ranked(a, 1.0), ranked(b, 0.5)], 0.0));
+    }
+
+    #[test]
+    fn stability_is_the_share_of_the_mask_that_survives_the_margin() {
+        // Crisp: every "on" cell is far above the threshold, every "off" cell far below.
+        let crisp = [4.0, 4.0, -4.0, -4.0];
+        assert_eq!(mask_stability(&crisp, 0.0, 1.0), 1.0);
+        // Diffuse: of the 4 cells above −1, only 1 is above +1.
+        let diffuse = [2.0, 0.5, -0.5, -0.9];
+        assert_eq!(mask_stability(&diffuse, 0.0, 1.0), 0.25);
+        // Nothing near the threshold at all: no mask, stability 0 (not NaN).
+        assert_eq!(mask_stability(&[-5.0; 4], 0.0, 1.0), 0.0);
+        // The threshold shifts the test.
+        assert_eq!(mask_stability(&diffuse, 0.5, 1.0), 0.5);
+    }
+
+    #[test]
+    fn the_weight_lets_a_crisp_mask_outrank_a_slightly_higher_window() {
+        assert_eq!(ranking_score(0.9, 0.25, 0.0), 0.9);
+        assert!((ranking_score(0.9, 0.25, 0.5) - 0.45).abs() < 1e-6);
+        assert!((ranking_score(0.9, 0.25, 1.0) - 0.225).abs() < 1e-6);
+        assert!(ranking_score(0.8, 1.0, 0.5) > ranking_score(0.9, 0.25, 0.5));
+        // NMS runs in the combined order: the crisp mask (lower window score, higher
+        // combined score) suppresses its diffuse duplicate, and a disjoint mask survives.
+        let diffuse = ranked(
+            local(0, 0, 20, 20, |_, _| true),
+            ranking_score(0.9, 0.25, 0.5),
+        );
+        let crisp = ranked(
+            local(1, 0, 20, 20, |_, _| true),
+            ranking_score(0.8, 1.0, 0.5),
+        );
+        let other = ranked(local(40, 40, 8, 8, |_, _| true), 0.1);
+        let kept = nms_in_score_order(vec![diffuse, other, crisp], 0.5, 10);
+        let xs: Vec<usize> = kept.iter().map(|r| r.local.x0).collect();
+        assert_eq!(xs, vec![1, 40]);
+        // `max` caps the kept list.
+        let one = nms_in_score_order(
+            vec![
+                ranked(local(0, 0, 8, 8, |_, _| true), 0.2),
+                ranked(local(40, 40, 8, 8, |_, _| true), 0.3),
+            ],
+            0.5,
+            1,
+        );
+        assert_eq!(one.len(), 1);
+        assert_eq!(one[0].local.x0, 40);
     }
 
     #[test]
@@ -989,6 +1148,18 @@ mod tests {
             },
             ProposalOptions {
                 scales: Some(vec![f64::NAN]),
+                ..ok.clone()
+            },
+            ProposalOptions {
+                stability_weight: -0.5,
+                ..ok.clone()
+            },
+            ProposalOptions {
+                stability_weight: f64::NAN,
+                ..ok.clone()
+            },
+            ProposalOptions {
+                stability_weight: MAX_STABILITY_WEIGHT + 1.0,
                 ..ok.clone()
             },
         ] {

@@ -216,3 +216,61 @@ fn embeddings_are_unit_vectors_pooled_inside_the_mask() {
     let dot: f32 = e[0].iter().zip(e[1]).map(|(a, b)| a * b).sum();
     assert!(dot > 0.99, "dot {dot}");
 }
+
+#[test]
+fn scores_are_the_window_probability_times_the_mask_stability() {
+    let (w, h) = (256, 192);
+    let img = common::squares_image(w, h, &[(64, 64), (160, 96)]);
+    let eng = engine(vec![0.7, 1.0]);
+    let plain = ProposalOptions {
+        stability_weight: 0.0,
+        ..ProposalOptions::default()
+    };
+    let by_window = eng.propose(&img, &plain).unwrap();
+    for weight in [0.5, 2.0] {
+        let ranked = eng
+            .propose(
+                &img,
+                &ProposalOptions {
+                    stability_weight: weight,
+                    ..plain.clone()
+                },
+            )
+            .unwrap();
+        assert!(!ranked.proposals.is_empty());
+        assert!(
+            ranked
+                .proposals
+                .windows(2)
+                .all(|p| p[0].score >= p[1].score),
+            "best first"
+        );
+        let mut matched = 0;
+        for p in &ranked.proposals {
+            assert!((0.0..=1.0).contains(&p.stability), "{}", p.stability);
+            // The same window ranked by its score alone: same mask and stability, and its
+            // score is the window probability.
+            if let Some(q) = by_window
+                .proposals
+                .iter()
+                .find(|q| q.window == p.window && q.mask == p.mask)
+            {
+                assert_eq!(q.stability, p.stability);
+                let expect = q.score * p.stability.powf(weight as f32);
+                assert!((p.score - expect).abs() < 1e-5, "{} vs {expect}", p.score);
+                matched += 1;
+            }
+        }
+        assert!(
+            matched >= 2,
+            "only {matched} proposals found in both rankings"
+        );
+        // The hand-built mask head is crisp on a square: stability 1, score unchanged, and
+        // both squares still come first.
+        let squares: Vec<_> = ranked.proposals.iter().take(2).collect();
+        for p in squares {
+            assert_eq!(p.stability, 1.0);
+            assert!((p.score - SIG3).abs() < 1e-4, "score {}", p.score);
+        }
+    }
+}

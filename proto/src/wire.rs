@@ -92,7 +92,15 @@ pub struct SegmentQuery {
     /// window's size at every chosen scale are missed.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub scales: Option<String>,
+    /// Exponent of the mask's stability in a hypothesis's score, in
+    /// [0, [`MAX_STABILITY_WEIGHT`]]; 0 ranks by the score head alone; `None` = server
+    /// default (0).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub stability_weight: Option<f64>,
 }
+
+/// Largest `stability_weight` a `POST /segment` may ask for.
+pub const MAX_STABILITY_WEIGHT: f64 = 4.0;
 
 /// Most windows a `POST /segment` may send through the mask head.
 pub const MAX_SEGMENT_WINDOWS: u32 = 500;
@@ -117,6 +125,7 @@ impl Default for SegmentQuery {
             embed: false,
             windows: None,
             scales: None,
+            stability_weight: None,
         }
     }
 }
@@ -146,6 +155,14 @@ impl SegmentQuery {
             return Err(invalid(
                 "windows",
                 format!("must be in 1..={MAX_SEGMENT_WINDOWS}"),
+            ));
+        }
+        if let Some(w) = self.stability_weight
+            && !(w.is_finite() && (0.0..=MAX_STABILITY_WEIGHT).contains(&w))
+        {
+            return Err(invalid(
+                "stability_weight",
+                format!("must be in [0, {MAX_STABILITY_WEIGHT}]"),
             ));
         }
         self.scale_list()?;
@@ -613,6 +630,18 @@ mod tests {
                 ..q.clone()
             },
             SegmentQuery {
+                stability_weight: Some(-0.1),
+                ..q.clone()
+            },
+            SegmentQuery {
+                stability_weight: Some(MAX_STABILITY_WEIGHT + 0.5),
+                ..q.clone()
+            },
+            SegmentQuery {
+                stability_weight: Some(f64::INFINITY),
+                ..q.clone()
+            },
+            SegmentQuery {
                 scales: Some(["1"; MAX_SEGMENT_SCALES + 1].join(",")),
                 ..q.clone()
             },
@@ -621,6 +650,7 @@ mod tests {
         }
         let ok = SegmentQuery {
             windows: Some(40),
+            stability_weight: Some(0.0),
             scales: Some("1.19, 0.84".into()),
             ..q.clone()
         };

@@ -153,6 +153,7 @@ pub fn run(args: WorkArgs) -> anyhow::Result<()> {
         embed: false,
         windows: args.segment_windows,
         scales: args.segment_scales.clone(),
+        stability_weight: None,
     };
     segment
         .validate()

@@ -215,6 +215,9 @@ impl Client {
         if let Some(w) = q.windows {
             url.push_str(&format!("&windows={w}"));
         }
+        if let Some(w) = q.stability_weight {
+            url.push_str(&format!("&stability_weight={w}"));
+        }
         if let Some(s) = &q.scales {
             // Digits, dots and commas only once validated; anything else is escaped.
             let escaped: String = s

@@ -43,6 +43,12 @@ pub struct SegmentParams {
     /// scales are faster; objects far from the window's size at every chosen scale are
     /// missed.
     scales: Option<String>,
+    /// Exponent of the mask's stability in a hypothesis's score, [0, 4] (default 0: the
+    /// score head alone, DeepMask's rule, which is also cheaper with a small `max` because
+    /// the mask head stops once `max` hypotheses are kept): score = window probability ×
+    /// stability^weight, where stability is the share of the mask that stays on when the
+    /// mask threshold moves by ±1 logit.
+    stability_weight: Option<f64>,
 }
 
 /// The media type of an image body: from `Content-Type`, which must be PNG or JPEG.
@@ -126,6 +132,7 @@ pub async fn segment(
         nms_iou: q.nms_iou.unwrap_or(defaults.nms_iou),
         embed: q.embed,
         windows: q.windows.map_or(defaults.windows, |w| w as usize),
+        stability_weight: q.stability_weight.unwrap_or(defaults.stability_weight),
         scales: q
             .scale_list()
             .map_err(|e| ApiError::BadRequest(e.to_string()))?,
