@@ -20,15 +20,16 @@
 //! be one object) or overlapping a higher-scored kept mask by more than `nms_iou`.
 //!
 //! Ranking: a proposal's score is its window's object probability times its mask's
-//! *stability* raised to `stability_weight` (default 0: the window probability alone). Stability is the mask's area on the mask head's
-//! M×M grid with the logit threshold raised by [`STABILITY_MARGIN`] over its area with the
-//! threshold lowered by as much: 1 for a crisp mask, near 0 for a diffuse one (the stability
-//! score of Segment Anything, Kirillov et al. 2023). The score head alone may rank many
-//! windows on one object, and on background, above the only window on another object; the
-//! mask head's confidence can separate them. With a weight, every chosen window goes through
-//! the mask head and NMS runs in the combined order; at weight 0 the window score alone
-//! ranks (DeepMask's rule) and work stops as soon as `max` proposals are kept, so small
-//! `max` values skip most of the mask head.
+//! *stability* raised to `stability_weight` (default 0: the window probability alone).
+//! Stability is the mask's area on the mask head's M×M grid with the logit threshold raised
+//! by [`STABILITY_MARGIN`] over its area with the threshold lowered by as much: 1 for a
+//! crisp mask, near 0 for a diffuse one (the stability score of Segment Anything, Kirillov
+//! et al. 2023). The score head alone may rank many windows on one object, and on
+//! background, above the only window on another object; the mask head's confidence can
+//! separate them. With a weight, every chosen window goes through the mask head and NMS
+//! runs in the combined order; at weight 0 the window score alone ranks (DeepMask's rule)
+//! and work stops as soon as `max` proposals are kept, so small `max` values skip most of
+//! the mask head.
 
 use std::path::Path;
 use std::time::Instant;
