@@ -196,7 +196,7 @@ pub struct EvalReport {
     pub thresholds: Vec<ThresholdResult>,
 }
 
-/// The summary `commonfate eval --json` prints.
+/// The summary `commonfate eval --json` prints (with a [`Ranking`] under `ranking`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct EvalSummary {
     /// COCO AP at IoU 0.3.
@@ -274,22 +274,32 @@ impl Inst {
         }
     }
 
+    /// Pixels set in both; 0 without decoding when the boxes do not overlap.
+    fn intersection(&self, other: &Inst) -> Result<u64, MaskError> {
+        let (Some(a), Some(b)) = (self.bounds, other.bounds) else {
+            return Ok(0);
+        };
+        if a[2].min(b[2]) <= a[0].max(b[0]) || a[3].min(b[3]) <= a[1].max(b[1]) {
+            return Ok(0);
+        }
+        self.runs.intersection(&other.runs)
+    }
+
     /// pycocotools' `rleIou` for one pair: `i / u`, with `u` the detection's area for a
     /// crowd region; 0 when the boxes do not overlap.
     fn iou(&self, gt: &Inst, crowd: bool) -> Result<f64, MaskError> {
-        let (Some(a), Some(b)) = (self.bounds, gt.bounds) else {
-            return Ok(0.0);
-        };
-        if a[2].min(b[2]) <= a[0].max(b[0]) || a[3].min(b[3]) <= a[1].max(b[1]) {
-            return Ok(0.0);
-        }
-        let i = self.runs.intersection(&gt.runs)?;
+        let i = self.intersection(gt)?;
+        Ok(self.iou_from(gt, crowd, i))
+    }
+
+    /// [`Inst::iou`] from an already computed intersection `i`.
+    fn iou_from(&self, gt: &Inst, crowd: bool, i: u64) -> f64 {
         let u = if crowd {
             self.area
         } else {
             self.area + gt.area - i
         };
-        Ok(if u == 0 { 0.0 } else { i as f64 / u as f64 })
+        if u == 0 { 0.0 } else { i as f64 / u as f64 }
     }
 }
 
@@ -318,6 +328,160 @@ pub fn evaluate_with(
     if params.max_dets == 0 {
         return Err(EvalError::BadParams("max_dets must be at least 1".into()));
     }
+    let Grouped {
+        image_ids,
+        mut gts_by_image,
+        mut dets_by_image,
+        num_dets,
+    } = group(gt, dets)?;
+
+    let mut evals = Vec::new();
+    for id in &image_ids {
+        let g = gts_by_image.remove(id).unwrap_or_default();
+        let d = dets_by_image.remove(id).unwrap_or_default();
+        if g.is_empty() && d.is_empty() {
+            continue;
+        }
+        evals.push(evaluate_image(g, d, params)?);
+    }
+
+    let num_gt: usize = evals.iter().map(|e| e.num_gt).sum();
+    // Global ranking: concatenation in image order, then a stable sort by score.
+    let scores: Vec<f64> = evals
+        .iter()
+        .flat_map(|e| e.scores.iter().copied())
+        .collect();
+    let mut order: Vec<usize> = (0..scores.len()).collect();
+    order.sort_by(|&a, &b| scores[b].total_cmp(&scores[a]));
+    let ranked_scores: Vec<f64> = order.iter().map(|&i| scores[i]).collect();
+
+    let thresholds = (0..params.iou_thrs.len())
+        .map(|t| {
+            let matched: Vec<bool> = evals
+                .iter()
+                .flat_map(|e| e.matched[t].iter().copied())
+                .collect();
+            let ignored: Vec<bool> = evals
+                .iter()
+                .flat_map(|e| e.ignored[t].iter().copied())
+                .collect();
+            let ranked: Vec<(bool, bool)> =
+                order.iter().map(|&i| (matched[i], ignored[i])).collect();
+            accumulate(params.iou_thrs[t], &ranked, &ranked_scores, num_gt)
+        })
+        .collect();
+    Ok(Evaluation {
+        images: image_ids.len(),
+        ground_truth: num_gt,
+        detections: num_dets,
+        detections_evaluated: scores.len(),
+        thresholds,
+    })
+}
+
+/// IoU at which [`ranking`] counts an object as found.
+pub const RANKING_IOU: f64 = 0.3;
+
+/// A proposal with less than this share of its pixels on the ground-truth objects is
+/// background for [`ranking`].
+pub const BACKGROUND_OVERLAP: f64 = 0.2;
+
+/// Where the first proposals of each image go (docs/results.md): how many objects the
+/// proposals find at all against how many the first `first` of their image find, and how
+/// many of those first ones lie on background.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Ranking {
+    /// Proposals per image (by score) counted as its first.
+    pub first: usize,
+    /// Ground-truth objects (non-crowd) the shares below are of.
+    pub objects: usize,
+    /// Share of the objects matched at IoU ≥ [`RANKING_IOU`] by some proposal of their image.
+    pub recall_any: f64,
+    /// Share of the objects matched at IoU ≥ [`RANKING_IOU`] by one of the first proposals.
+    pub recall_first: f64,
+    /// First proposals counted (`first` per image, fewer where an image has fewer).
+    pub first_proposals: usize,
+    /// Share of the first proposals with under [`BACKGROUND_OVERLAP`] of their pixels on
+    /// the objects (crowd regions included).
+    pub background_first: f64,
+}
+
+/// The [`Ranking`] of `dets` against `gt`, with the first `first` proposals of each image
+/// (by score, ties in input order). Matching is not one-to-one: a proposal may find several
+/// objects, and a second proposal on a found object is neither background nor a find.
+pub fn ranking(gt: &CocoDataset, dets: &[CocoResult], first: usize) -> Result<Ranking, EvalError> {
+    if first == 0 {
+        return Err(EvalError::BadParams(
+            "the first proposals must be at least 1".into(),
+        ));
+    }
+    let Grouped {
+        image_ids,
+        mut gts_by_image,
+        mut dets_by_image,
+        ..
+    } = group(gt, dets)?;
+    let (mut objects, mut any, mut found, mut counted, mut background) = (0, 0, 0, 0, 0);
+    for id in &image_ids {
+        let gts = gts_by_image.remove(id).unwrap_or_default();
+        let mut dets = dets_by_image.remove(id).unwrap_or_default();
+        dets.sort_by(|a, b| b.1.total_cmp(&a.1));
+        // `best[g]`: the first rank at which object g is found.
+        let mut best: Vec<Option<usize>> = vec![None; gts.len()];
+        for (rank, (d, _)) in dets.iter().enumerate() {
+            let mask_error = |source| EvalError::Mask {
+                what: format!("detection {rank} of image {id}"),
+                source,
+            };
+            let mut on_objects = 0u64;
+            for (g, (inst, crowd)) in gts.iter().enumerate() {
+                let i = d.intersection(inst).map_err(mask_error)?;
+                on_objects += i;
+                if !crowd && best[g].is_none() && d.iou_from(inst, false, i) >= RANKING_IOU {
+                    best[g] = Some(rank);
+                }
+            }
+            if rank < first {
+                counted += 1;
+                if (on_objects as f64) < BACKGROUND_OVERLAP * d.area as f64 {
+                    background += 1;
+                }
+            }
+        }
+        for (g, (_, crowd)) in gts.iter().enumerate() {
+            if *crowd {
+                continue;
+            }
+            objects += 1;
+            any += usize::from(best[g].is_some());
+            found += usize::from(best[g].is_some_and(|r| r < first));
+        }
+    }
+    let share = |n: usize, d: usize| if d == 0 { 0.0 } else { n as f64 / d as f64 };
+    Ok(Ranking {
+        first,
+        objects,
+        recall_any: share(any, objects),
+        recall_first: share(found, objects),
+        first_proposals: counted,
+        background_first: share(background, counted),
+    })
+}
+
+/// Ground truth and detections decoded and grouped by image.
+struct Grouped {
+    /// Every ground-truth image id, ascending.
+    image_ids: Vec<u64>,
+    /// Per image, its annotations (with the crowd flag) in input order.
+    gts_by_image: HashMap<u64, Vec<(Inst, bool)>>,
+    /// Per image, its detections (with their scores) in input order.
+    dets_by_image: HashMap<u64, Vec<(Inst, f64)>>,
+    /// Detections kept (of the dataset's categories).
+    num_dets: usize,
+}
+
+/// Decodes and groups `gt` and `dets` by image, with the checks the module notes list.
+fn group(gt: &CocoDataset, dets: &[CocoResult]) -> Result<Grouped, EvalError> {
     let cats: HashSet<u32> = gt.categories.iter().map(|c| c.id).collect();
     let mut image_ids: Vec<u64> = gt.images.iter().map(|i| i.id).collect();
     image_ids.sort_unstable();
@@ -387,47 +551,11 @@ pub fn evaluate_with(
         num_dets += 1;
     }
 
-    let mut evals = Vec::new();
-    for id in &image_ids {
-        let g = gts_by_image.remove(id).unwrap_or_default();
-        let d = dets_by_image.remove(id).unwrap_or_default();
-        if g.is_empty() && d.is_empty() {
-            continue;
-        }
-        evals.push(evaluate_image(g, d, params)?);
-    }
-
-    let num_gt: usize = evals.iter().map(|e| e.num_gt).sum();
-    // Global ranking: concatenation in image order, then a stable sort by score.
-    let scores: Vec<f64> = evals
-        .iter()
-        .flat_map(|e| e.scores.iter().copied())
-        .collect();
-    let mut order: Vec<usize> = (0..scores.len()).collect();
-    order.sort_by(|&a, &b| scores[b].total_cmp(&scores[a]));
-    let ranked_scores: Vec<f64> = order.iter().map(|&i| scores[i]).collect();
-
-    let thresholds = (0..params.iou_thrs.len())
-        .map(|t| {
-            let matched: Vec<bool> = evals
-                .iter()
-                .flat_map(|e| e.matched[t].iter().copied())
-                .collect();
-            let ignored: Vec<bool> = evals
-                .iter()
-                .flat_map(|e| e.ignored[t].iter().copied())
-                .collect();
-            let ranked: Vec<(bool, bool)> =
-                order.iter().map(|&i| (matched[i], ignored[i])).collect();
-            accumulate(params.iou_thrs[t], &ranked, &ranked_scores, num_gt)
-        })
-        .collect();
-    Ok(Evaluation {
-        images: image_ids.len(),
-        ground_truth: num_gt,
-        detections: num_dets,
-        detections_evaluated: scores.len(),
-        thresholds,
+    Ok(Grouped {
+        image_ids,
+        gts_by_image,
+        dets_by_image,
+        num_dets,
     })
 }
 
@@ -810,6 +938,41 @@ mod tests {
         empty.annotations.clear();
         let r = evaluate(&empty, &[det(&gts[0], 0.9)]).unwrap();
         assert_eq!(r.ap30, -1.0);
+    }
+
+    #[test]
+    fn ranking_counts_finds_within_the_first_proposals_and_background() {
+        // Three objects (8×8 squares); the proposals in score order: background (off every
+        // object), object 0, a second find of object 0 (shifted), background touching
+        // object 1 on 1/8 of it (under the 0.2 rule), then object 2.
+        let gts = [square(0, 0, 8), square(16, 0, 8), square(0, 16, 8)];
+        let ds = one_image(&gts);
+        let touching = Mask::from_fn(32, 32, |x, y| (23..31).contains(&x) && (0..8).contains(&y));
+        let dets = [
+            det(&square(24, 24, 8), 0.9),
+            det(&gts[0], 0.8),
+            det(&square(1, 0, 8), 0.7),
+            det(&touching, 0.6),
+            det(&gts[2], 0.5),
+        ];
+        let r = ranking(&ds, &dets, 2).unwrap();
+        assert_eq!((r.first, r.objects, r.first_proposals), (2, 3, 2));
+        assert!(close(r.recall_any, 2.0 / 3.0), "{r:?}");
+        assert!(close(r.recall_first, 1.0 / 3.0), "{r:?}");
+        assert!(close(r.background_first, 0.5), "{r:?}");
+        // The first 5 hold both finds and both background proposals; the duplicate is
+        // neither. Input order does not matter: the proposals are ranked by score.
+        let mut shuffled = dets.to_vec();
+        shuffled.reverse();
+        let r = ranking(&ds, &shuffled, 5).unwrap();
+        assert!(close(r.recall_first, 2.0 / 3.0), "{r:?}");
+        assert!(close(r.background_first, 2.0 / 5.0), "{r:?}");
+        // More first proposals than an image has: all of them count, no more.
+        assert_eq!(ranking(&ds, &dets, 100).unwrap().first_proposals, 5);
+        assert!(matches!(
+            ranking(&ds, &dets, 0),
+            Err(EvalError::BadParams(_))
+        ));
     }
 
     #[test]

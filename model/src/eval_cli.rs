@@ -1,7 +1,8 @@
 //! `commonfate eval`: runs an exported model through the proposal engine over every image of
 //! a COCO directory, scores the proposals with [`crate::eval`] (AP at IoU 0.3 and 0.5,
 //! COCO 101-point and VOC07 11-point), optionally writes the COCO results JSON, and reports
-//! where the time went per stage.
+//! where the time went per stage and where the first proposals of each image go
+//! ([`crate::eval::ranking`]).
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -11,7 +12,7 @@ use clap::Args;
 use commonfate_proto::coco::{self, CocoDataset, CocoResult, OBJECT_CATEGORY_ID};
 use indicatif::{ProgressBar, ProgressStyle};
 
-use crate::eval::{EvalReport, evaluate};
+use crate::eval::{EvalReport, RANKING_IOU, evaluate, ranking};
 use crate::proposals::{ProposalEngine, ProposalOptions, StageTimings};
 use crate::runtime::RuntimeOptions;
 
@@ -27,9 +28,15 @@ pub struct EvalArgs {
     /// Write the detections as a COCO results JSON file here.
     #[arg(long)]
     pub predictions: Option<PathBuf>,
-    /// Print one JSON object (ap30, ap50, ap30_voc11, ap50_voc11, images, detections).
+    /// Print one JSON object (ap30, ap50, ap30_voc11, ap50_voc11, images, detections, and
+    /// `ranking`: recall_any, recall_first, background_first and their counts).
     #[arg(long)]
     pub json: bool,
+    /// Proposals per image (by score) counted as its first: the share of objects they find
+    /// at IoU ≥ 0.3, against the share any proposal finds, and the share of them on
+    /// background (under 0.2 of their pixels on an object).
+    #[arg(long, default_value_t = 5, value_parser = clap::value_parser!(u64).range(1..=100))]
+    pub first: u64,
     /// Evaluate only the first N images (by id).
     #[arg(long)]
     pub limit: Option<usize>,
@@ -215,11 +222,12 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
             .with_context(|| format!("writing predictions {}", path.display()))?;
     }
     let r = &outcome.report;
+    let rank =
+        ranking(&gt, &outcome.detections, args.first as usize).context("ranking the detections")?;
     if args.json {
-        println!(
-            "{}",
-            serde_json::to_string(&r.summary()).context("serialising the summary")?
-        );
+        let mut out = serde_json::to_value(r.summary()).context("serialising the summary")?;
+        out["ranking"] = serde_json::to_value(rank).context("serialising the ranking")?;
+        println!("{out}");
     } else {
         let t = &outcome.mean_timings;
         println!("model        {}", args.model.display());
@@ -230,6 +238,15 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
         println!("             COCO (101-pt)   VOC07 (11-pt)");
         println!("AP@0.3       {:>13.4}   {:>13.4}", r.ap30, r.ap30_voc11);
         println!("AP@0.5       {:>13.4}   {:>13.4}", r.ap50, r.ap50_voc11);
+        println!(
+            "ranking      {:.1} % of the {} objects found (IoU ≥ {RANKING_IOU}) by some proposal, {:.1} % by one of the first {} of their image; {:.1} % of those first {} proposals on background",
+            100.0 * rank.recall_any,
+            rank.objects,
+            100.0 * rank.recall_first,
+            rank.first,
+            100.0 * rank.background_first,
+            rank.first_proposals
+        );
         println!(
             "time/image   {:.1} ms (prepare {:.1}, trunk {:.1}, select {:.1}, mask head {:.1}, paste+nms {:.1}); {} windows scored, {} masks",
             t.total_ms,
