@@ -356,15 +356,15 @@ pub fn run(args: CurveArgs) -> anyhow::Result<()> {
     let mut points = Vec::new();
     let mut stages = Vec::new();
     crate::progress::say(&bar, "bottom-up proposals on both splits");
-    let bu_test = crate::experiments::evaluate_bottom_up(&ev.test_dir, &ev.test)?;
-    let bu_val = crate::experiments::evaluate_bottom_up(&ev.val_dir, &ev.val)?;
+    let (bu_test, bu_test_dets) = crate::experiments::evaluate_bottom_up(&ev.test_dir, &ev.test)?;
+    let (bu_val, bu_val_dets) = crate::experiments::evaluate_bottom_up(&ev.val_dir, &ev.val)?;
     points.push(Point {
         chain: "bottom-up".into(),
         budget: 0,
         steps: 0,
         seed: args.seed,
-        test: score(&bu_test),
-        val: score(&bu_val),
+        test: score(&ev.test, &bu_test, &bu_test_dets)?,
+        val: score(&ev.val, &bu_val, &bu_val_dets)?,
         train_seconds: 0.0,
     });
     bar.inc(1);

@@ -146,6 +146,11 @@ pub struct SplitScore {
     pub ap50: f64,
     /// Recall of ground-truth objects at precision ≥ 0.5 (IoU 0.5).
     pub recall_at_p50: f64,
+    /// Share of the objects found (IoU ≥ 0.3) by one of the first [`RANKED_FIRST`]
+    /// proposals of their image ([`commonfate_model::eval::ranking`]).
+    pub first_recall: f64,
+    /// Share of those first proposals on background (under 0.2 of their pixels on objects).
+    pub first_background: f64,
     /// Images.
     pub images: usize,
 }
@@ -219,20 +224,28 @@ pub struct Evaluated {
     pub test_detections: Vec<CocoResult>,
 }
 
-/// The scores of one evaluation report.
-pub fn score(r: &EvalReport) -> SplitScore {
+/// Proposals per image counted as its first in [`SplitScore::first_recall`] and
+/// [`SplitScore::first_background`]: as many as a robot's policy looks at.
+pub const RANKED_FIRST: usize = 5;
+
+/// The scores of one evaluation: `r` is the report of `dets` against `gt`.
+pub fn score(gt: &CocoDataset, r: &EvalReport, dets: &[CocoResult]) -> anyhow::Result<SplitScore> {
+    let rank = commonfate_model::eval::ranking(gt, dets, RANKED_FIRST)
+        .context("ranking the detections")?;
     let recall = r
         .thresholds
         .iter()
         .find(|t| (t.iou_thr - 0.5).abs() < 1e-9)
         .map(|t| t.pr.recall_at_precision(0.5))
         .unwrap_or(0.0);
-    SplitScore {
+    Ok(SplitScore {
         ap30: r.ap30,
         ap50: r.ap50,
         recall_at_p50: recall,
+        first_recall: rank.recall_first,
+        first_background: rank.background_first,
         images: r.images,
-    }
+    })
 }
 
 impl Evaluator {
@@ -285,8 +298,8 @@ impl Evaluator {
             &bar,
         )?;
         Ok(Evaluated {
-            test: score(&t.report),
-            val: score(&v.report),
+            test: score(&self.test, &t.report, &t.detections)?,
+            val: score(&self.val, &v.report, &v.detections)?,
             test_report: t.report,
             test_detections: t.detections,
         })
@@ -456,15 +469,13 @@ fn render_sets(args: &DemoArgs, ui: &Ui) -> anyhow::Result<(Evaluator, BottomUpS
         &ui.status,
         "bottom-up proposals on the test and validation images",
     );
+    let (bu_test, bu_test_dets) =
+        crate::experiments::evaluate_bottom_up(&evaluator.test_dir, &evaluator.test)?;
+    let (bu_val, bu_val_dets) =
+        crate::experiments::evaluate_bottom_up(&evaluator.val_dir, &evaluator.val)?;
     let bottom_up = BottomUpScore {
-        test: score(&crate::experiments::evaluate_bottom_up(
-            &evaluator.test_dir,
-            &evaluator.test,
-        )?),
-        val: score(&crate::experiments::evaluate_bottom_up(
-            &evaluator.val_dir,
-            &evaluator.val,
-        )?),
+        test: score(&evaluator.test, &bu_test, &bu_test_dets)?,
+        val: score(&evaluator.val, &bu_val, &bu_val_dets)?,
     };
     Ok((evaluator, bottom_up))
 }
@@ -847,6 +858,15 @@ fn print_summary(args: &DemoArgs, report: &DemoReport) {
             b.test.ap30,
             report.bottom_up.test.ap50,
             report.bottom_up.test.ap30
+        );
+        eprintln!(
+            "the first {RANKED_FIRST} proposals per test image: {:.0} % -> {:.0} % of the objects found, {:.0} % -> {:.0} % on background; bottom-up {:.0} % / {:.0} %",
+            100.0 * a.test.first_recall,
+            100.0 * b.test.first_recall,
+            100.0 * a.test.first_background,
+            100.0 * b.test.first_background,
+            100.0 * report.bottom_up.test.first_recall,
+            100.0 * report.bottom_up.test.first_background
         );
     }
     eprintln!("report: {}", args.out.join("report.html").display());

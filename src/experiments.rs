@@ -240,7 +240,7 @@ pub fn run(args: ExperimentsArgs) -> anyhow::Result<()> {
     // Bottom-up: deterministic, evaluated once.
     for (name, dir, gt) in &sets {
         bar.set_message(format!("bottom-up on {name}"));
-        let r = evaluate_bottom_up(dir, gt)?;
+        let (r, _) = evaluate_bottom_up(dir, gt)?;
         for &seed in &args.seeds {
             scores.push(Score {
                 method: Method::BottomUp,
@@ -382,7 +382,11 @@ pub fn run(args: ExperimentsArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-pub(crate) fn evaluate_bottom_up(dir: &Path, gt: &CocoDataset) -> anyhow::Result<EvalReport> {
+/// The bottom-up baseline's proposals on every image of `gt` (in `dir`) and their report.
+pub(crate) fn evaluate_bottom_up(
+    dir: &Path,
+    gt: &CocoDataset,
+) -> anyhow::Result<(EvalReport, Vec<CocoResult>)> {
     let mut dets = Vec::new();
     for img in &gt.images {
         let path = CocoDataset::image_path(dir, img);
@@ -398,7 +402,9 @@ pub(crate) fn evaluate_bottom_up(dir: &Path, gt: &CocoDataset) -> anyhow::Result
             });
         }
     }
-    commonfate_model::eval::evaluate(gt, &dets).context("evaluating bottom-up proposals")
+    let report =
+        commonfate_model::eval::evaluate(gt, &dets).context("evaluating bottom-up proposals")?;
+    Ok((report, dets))
 }
 
 /// B interactions by the sim robots on `model`'s hypotheses, positives exported to `out`.

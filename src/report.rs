@@ -348,20 +348,27 @@ pub fn write(
     let mut rows = String::new();
     for v in &report.versions {
         rows.push_str(&format!(
-            "<tr><td>{}</td><td>{}</td><td>{:.3}</td><td>{:.3}</td><td>{:.3}</td><td>{:.3}</td><td>{:.0}</td></tr>\n",
+            "<tr><td>{}</td><td>{}</td><td>{:.3}</td><td>{:.3}</td><td>{:.3}</td><td>{:.0} %</td><td>{:.0} %</td><td>{:.3}</td><td>{:.0}</td></tr>\n",
             html_escape(&v.version),
             v.interactions,
             v.test.ap30,
             v.test.ap50,
             v.test.recall_at_p50,
+            100.0 * v.test.first_recall,
+            100.0 * v.test.first_background,
             v.val.ap50,
             v.at_s
         ));
     }
     let b = &report.bottom_up;
     rows.push_str(&format!(
-        "<tr><td>bottom-up (no learning)</td><td>–</td><td>{:.3}</td><td>{:.3}</td><td>{:.3}</td><td>{:.3}</td><td>–</td></tr>\n",
-        b.test.ap30, b.test.ap50, b.test.recall_at_p50, b.val.ap50
+        "<tr><td>bottom-up (no learning)</td><td>–</td><td>{:.3}</td><td>{:.3}</td><td>{:.3}</td><td>{:.0} %</td><td>{:.0} %</td><td>{:.3}</td><td>–</td></tr>\n",
+        b.test.ap30,
+        b.test.ap50,
+        b.test.recall_at_p50,
+        100.0 * b.test.first_recall,
+        100.0 * b.test.first_background,
+        b.val.ap50
     ));
     let fonts = if register_font() {
         ""
@@ -382,8 +389,12 @@ training on {backend};
 {fonts}
 <h2>Model versions</h2>
 <table><tr><th>version</th><th>interactions seen</th><th>test AP@0.3</th><th>test AP@0.5</th>
-<th>test recall @ P≥0.5</th><th>val AP@0.5</th><th>at s</th></tr>
+<th>test recall @ P≥0.5</th><th>test objects found by the first {first}</th>
+<th>test first {first} on background</th><th>val AP@0.5</th><th>at s</th></tr>
 {rows}</table>
+<p>The first {first}: each test image's {first} best-scored proposals, as many as a robot
+weighs; an object is found at IoU ≥ 0.3, a proposal is on background with under 0.2 of its
+pixels on objects.</p>
 <h2>AP vs interactions</h2><img src="ap.png" alt="AP vs interactions">
 <h2>The robot performs better experiments with time</h2><img src="recall.png" alt="recall and pick success">
 <h2>Precision–recall</h2><img src="pr.png" alt="precision-recall curves">
@@ -392,6 +403,7 @@ training on {backend};
 </body></html>
 "#,
         interactions = report.interactions,
+        first = crate::demo::RANKED_FIRST,
         workers = report.args["workers"],
         secs = report.seconds,
         machine = html_escape(&report.machine),

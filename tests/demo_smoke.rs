@@ -55,6 +55,19 @@ fn tiny_demo_finishes_and_writes_its_report() {
         .as_array()
         .expect("versions in report.json");
     assert!(!versions.is_empty(), "{report}");
+    // Every version and the bottom-up baseline carry the first-proposals shares.
+    for split in versions
+        .iter()
+        .map(|v| &v["test"])
+        .chain([&report["bottom_up"]["test"]])
+    {
+        for key in ["first_recall", "first_background"] {
+            let share = split[key].as_f64().unwrap_or(-1.0);
+            assert!((0.0..=1.0).contains(&share), "{key} {share} in {split}");
+        }
+    }
+    let html = std::fs::read_to_string(out.join("report.html")).unwrap();
+    assert!(html.contains("first 5 on background"), "{html}");
     for file in ["report.html", "ap.png", "masks.png"] {
         assert!(out.join(file).is_file(), "{file} missing");
     }
