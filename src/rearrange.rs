@@ -8,9 +8,13 @@
 //! 2. describes each segment: an RGB histogram (4×4×4 bins) of its pixels, its area and,
 //!    from the learned model, the trunk's features pooled inside the mask
 //!    (`POST /segment?embed=true`);
-//! 3. matches current to target segments with an optimal assignment (Kuhn–Munkres, from the
+//! 3. keeps the segments that lie where the current and the target image differ (at least
+//!    `--min-changed` of a segment's pixels differ by more than [`CHANGE_THRESHOLD`] in some
+//!    channel): a segment on unchanged background, or on an object already in place, has
+//!    nothing to do;
+//! 4. matches current to target segments with an optimal assignment (Kuhn–Munkres, from the
 //!    `pathfinding` crate), pairs costlier than `--max-match-cost` left unmatched;
-//! 4. of the matched pairs whose centroids are more than `--tolerance` px apart, moves the
+//! 5. of the matched pairs whose centroids are more than `--tolerance` px apart, moves the
 //!    best-matched of the least-tried: pick at its centroid (the nearest mask pixel if the
 //!    centroid is off the mask) with the jaws across its major axis — turned by ±45° or 90°
 //!    on later tries of the same target, as a grasp that fails once fails again — and
@@ -80,6 +84,45 @@ pub struct RearrangeArgs {
     /// Hypotheses asked of the learned model per image.
     #[arg(long, default_value_t = 15)]
     pub max_segments: u32,
+    /// Only segments with at least this share (0..1) of their pixels where the current and
+    /// the target image differ are matched and moved; 0 matches every segment.
+    #[arg(long, default_value_t = 0.3, value_parser = parse_share)]
+    pub min_changed: f64,
+}
+
+fn parse_share(s: &str) -> Result<f64, String> {
+    let v: f64 = s.parse().map_err(|e| format!("{s:?}: {e}"))?;
+    if (0.0..=1.0).contains(&v) {
+        Ok(v)
+    } else {
+        Err(format!("{v} is not in 0..1"))
+    }
+}
+
+/// A pixel differs between the current and the target image when some channel differs by
+/// more than this (0..255; the sim's sensor noise has σ 2.5 per image).
+pub const CHANGE_THRESHOLD: u8 = 30;
+
+/// Per pixel (row-major): whether `a` and `b` differ by more than `threshold` in some
+/// channel. The images must have the same size.
+pub fn changed_pixels(a: &RgbImage, b: &RgbImage, threshold: u8) -> Vec<bool> {
+    debug_assert_eq!(a.dimensions(), b.dimensions());
+    a.pixels()
+        .zip(b.pixels())
+        .map(|(p, q)| (0..3).any(|k| p.0[k].abs_diff(q.0[k]) > threshold))
+        .collect()
+}
+
+/// The share of `mask`'s pixels that are set in `changed` (0 for an empty mask).
+pub fn changed_share(mask: &Mask, changed: &[bool]) -> f64 {
+    let (mut on, mut hit) = (0usize, 0usize);
+    for (&m, &c) in mask.data().iter().zip(changed) {
+        if m != 0 {
+            on += 1;
+            hit += usize::from(c);
+        }
+    }
+    if on == 0 { 0.0 } else { hit as f64 / on as f64 }
 }
 
 /// A segment and its description.
@@ -260,6 +303,9 @@ pub struct EpisodeConfig {
     pub tolerance: f64,
     /// Matching threshold.
     pub max_match_cost: f64,
+    /// Share of a segment's pixels that must differ between the current and the target
+    /// image for it to be matched (0: every segment).
+    pub min_changed: f64,
 }
 
 /// How one episode went.
@@ -300,12 +346,25 @@ pub fn run_episode(
     let capped = loop {
         let img = world.capture(0);
         let current = seg.segment(&img, world)?;
-        let cost: Vec<Vec<f64>> = current
+        // Indices of the current and goal segments where the two images differ.
+        let changed = changed_pixels(&img, &target_img, CHANGE_THRESHOLD);
+        let live = |s: &Segment| {
+            cfg.min_changed <= 0.0 || changed_share(&s.mask, &changed) >= cfg.min_changed
+        };
+        let cur_idx: Vec<usize> = (0..current.len()).filter(|&i| live(&current[i])).collect();
+        let goal_idx: Vec<usize> = (0..goals.len()).filter(|&i| live(&goals[i])).collect();
+        let cost: Vec<Vec<f64>> = cur_idx
             .iter()
-            .map(|c| goals.iter().map(|g| c.cost(g)).collect())
+            .map(|&c| {
+                goal_idx
+                    .iter()
+                    .map(|&g| current[c].cost(&goals[g]))
+                    .collect()
+            })
             .collect();
         let mut todo: Vec<(usize, usize)> = match_segments(&cost, cfg.max_match_cost)
             .into_iter()
+            .map(|(c, g)| (cur_idx[c], goal_idx[g]))
             .filter(|&(c, g)| dist(current[c].centroid, goals[g].centroid) > cfg.tolerance)
             .collect();
         // Best-matched first among the least-tried (the sort is stable).
@@ -448,6 +507,7 @@ pub fn run(args: RearrangeArgs) -> anyhow::Result<()> {
         max_interactions: args.max_interactions,
         tolerance: args.tolerance,
         max_match_cost: args.max_match_cost,
+        min_changed: args.min_changed,
     };
     let bar = ProgressBar::new((args.episodes * args.methods.len()) as u64);
     bar.set_style(
@@ -520,9 +580,9 @@ pub fn run(args: RearrangeArgs) -> anyhow::Result<()> {
 
 fn markdown(args: &RearrangeArgs, results: &[MethodResult]) -> String {
     let mut s = format!(
-        "Rearrangement, {} episodes (seed {}), success = every object within {} px, at most {} interactions\n\n\
+        "Rearrangement, {} episodes (seed {}), success = every object within {} px, at most {} interactions, segments matched with at least {} of their pixels changed\n\n\
          | segmentation | success rate | mean interactions | failures (cap / not moved / misplaced) |\n|---|---|---|---|\n",
-        args.episodes, args.seed, args.tolerance, args.max_interactions
+        args.episodes, args.seed, args.tolerance, args.max_interactions, args.min_changed
     );
     for r in results {
         let count = |m: &str| {
@@ -613,6 +673,8 @@ mod tests {
             max_interactions: 10,
             tolerance: 15.0,
             max_match_cost: 1.0,
+            // The stuck square lies on unchanged background: match it anyway.
+            min_changed: 0.0,
         };
         let mut seg = Stuck { calls: 0 };
         let (ep, images) = run_episode(&mut seg, &mut world, &target, &cfg).unwrap();
@@ -626,6 +688,53 @@ mod tests {
     }
 
     #[test]
+    fn changed_share_counts_the_mask_pixels_that_differ() {
+        let a = RgbImage::from_pixel(10, 10, image::Rgb([100, 100, 100]));
+        let mut b = a.clone();
+        // Columns 0..5 differ by 40 in green, column 5 by the threshold exactly (not a change).
+        for y in 0..10 {
+            for x in 0..5 {
+                b.put_pixel(x, y, image::Rgb([100, 140, 100]));
+            }
+            b.put_pixel(5, y, image::Rgb([100 + CHANGE_THRESHOLD, 100, 100]));
+        }
+        let changed = changed_pixels(&a, &b, CHANGE_THRESHOLD);
+        assert_eq!(changed.iter().filter(|&&c| c).count(), 50);
+        let left = Mask::from_fn(10, 10, |x, _| x < 2);
+        let half = Mask::from_fn(10, 10, |x, _| (3..7).contains(&x));
+        assert_eq!(changed_share(&left, &changed), 1.0);
+        assert_eq!(changed_share(&half, &changed), 0.5);
+        assert_eq!(
+            changed_share(&Mask::from_fn(10, 10, |_, _| false), &changed),
+            0.0
+        );
+    }
+
+    #[test]
+    fn segments_on_unchanged_background_are_not_moved() {
+        // The stuck square sits where the current and target images agree: with the change
+        // filter on, the agent has nothing to do and stops at once.
+        let (mut world, target, _) = episode_worlds(5, 1);
+        let img = world.capture(0);
+        let square = Mask::from_fn(img.width(), img.height(), |x, y| {
+            (40..60).contains(&x) && (40..60).contains(&y)
+        });
+        let changed = changed_pixels(&img, &clone_world(&target).capture(0), CHANGE_THRESHOLD);
+        assert!(changed_share(&square, &changed) < 0.3);
+        let cfg = EpisodeConfig {
+            max_interactions: 10,
+            tolerance: 15.0,
+            max_match_cost: 1.0,
+            min_changed: 0.3,
+        };
+        let mut seg = Stuck { calls: 0 };
+        let (ep, _) = run_episode(&mut seg, &mut world, &target, &cfg).unwrap();
+        assert_eq!(ep.interactions, 0);
+        assert_eq!(world.interactions(), 0);
+        assert_eq!(ep.failure.as_deref(), Some("not-moved"));
+    }
+
+    #[test]
     fn the_oracle_solves_an_easy_episode() {
         // With ground-truth masks the agent reaches the target in most episodes; check a
         // few and that no episode spends more than the cap.
@@ -633,6 +742,7 @@ mod tests {
             max_interactions: 10,
             tolerance: 15.0,
             max_match_cost: 0.5,
+            min_changed: 0.3,
         };
         let mut wins = 0;
         for i in 0..4 {
