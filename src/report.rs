@@ -102,7 +102,8 @@ fn draw_lines(
         mesh.x_labels(0).y_labels(0);
     }
     mesh.draw().map_err(|e| anyhow::anyhow!("{e}"))?;
-    for (name, color, pts) in series {
+    // A series without points (a chain that was skipped) is neither drawn nor listed.
+    for (name, color, pts) in series.iter().filter(|s| !s.2.is_empty()) {
         let c = *color;
         let s = chart
             .draw_series(LineSeries::new(pts.iter().copied(), c.stroke_width(2)))
@@ -413,4 +414,34 @@ pixels on objects.</p>
     );
     std::fs::write(out.join("report.html"), html).context("writing report.html")?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn pixels_of(buf: &[u8], c: RGBColor) -> usize {
+        buf.chunks_exact(3)
+            .filter(|p| p[0] == c.0 && p[1] == c.1 && p[2] == c.2)
+            .count()
+    }
+
+    #[test]
+    fn a_series_without_points_is_neither_drawn_nor_in_the_legend() {
+        let (drawn, skipped) = (RGBColor(230, 25, 75), RGBColor(0, 130, 200));
+        let series = vec![
+            ("drawn", drawn, vec![(0.0, 0.1), (1.0, 0.3)]),
+            ("skipped", skipped, Vec::new()),
+        ];
+        let (w, h) = (360u32, 240u32);
+        let mut buf = vec![0u8; (w * h * 3) as usize];
+        // With a font the legend is drawn too, and an empty series must not be listed.
+        let text = register_font();
+        draw_lines(&mut buf, (w, h), text, "t", "x", "y", 1.0, &series).unwrap();
+        assert!(
+            pixels_of(&buf, drawn) > 0,
+            "the series with points is drawn"
+        );
+        assert_eq!(pixels_of(&buf, skipped), 0, "nothing of the empty series");
+    }
 }
