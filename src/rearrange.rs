@@ -86,17 +86,8 @@ pub struct RearrangeArgs {
     pub max_segments: u32,
     /// Only segments with at least this share (0..1) of their pixels where the current and
     /// the target image differ are matched and moved; 0 matches every segment.
-    #[arg(long, default_value_t = 0.3, value_parser = parse_share)]
+    #[arg(long, default_value_t = 0.3, value_parser = commonfate_model::train_cli::parse_fraction)]
     pub min_changed: f64,
-}
-
-fn parse_share(s: &str) -> Result<f64, String> {
-    let v: f64 = s.parse().map_err(|e| format!("{s:?}: {e}"))?;
-    if (0.0..=1.0).contains(&v) {
-        Ok(v)
-    } else {
-        Err(format!("{v} is not in 0..1"))
-    }
 }
 
 /// A pixel differs between the current and the target image when some channel differs by

@@ -245,8 +245,8 @@ impl TrainArgs {
     }
 }
 
-/// Runs `commonfate train`.
-fn parse_fraction(s: &str) -> Result<f64, String> {
+/// A fraction: a number in [0, 1] (a clap value parser).
+pub fn parse_fraction(s: &str) -> Result<f64, String> {
     match s.parse::<f64>() {
         Ok(v) if (0.0..=1.0).contains(&v) => Ok(v),
         Ok(v) => Err(format!("{v} is not in [0, 1]")),
@@ -254,6 +254,7 @@ fn parse_fraction(s: &str) -> Result<f64, String> {
     }
 }
 
+/// Runs `commonfate train`.
 pub fn run(args: TrainArgs) -> anyhow::Result<()> {
     let net_cfg = args.net_config()?;
     let cfg = args.train_config();
