@@ -9,7 +9,7 @@
 //!    the sim robots collect the new interactions on the previous version's hypotheses
 //!    through the fast in-process path ([`crate::harness::collect`]), the examples join a pool
 //!    (every positive and every failed pick's background window; past `--max-images` a
-//!    uniform reservoir), and the next version trains *from the previous one* for steps in
+//!    uniform sample of all of them, [`crate::harness::sample`]), and the next version trains *from the previous one* for steps in
 //!    proportion to the new interactions. Every version is scored on both splits, with the
 //!    robots' pick success on it and test recall at precision ≥ 0.5.
 //! 4. Beside it: strong supervision on as many sim scenes with every mask (same steps,
@@ -26,7 +26,7 @@ use std::time::{Duration, Instant};
 use anyhow::Context;
 use clap::Args;
 use commonfate_model::config::NetConfig;
-use commonfate_model::data::{Dataset, Instance, Sampler, SamplingConfig, TrainImage, TrainSet};
+use commonfate_model::data::{Dataset, Instance, Sampler, SamplingConfig, TrainSet};
 use commonfate_model::loss::MaskLoss;
 use commonfate_model::train::{RunOptions, TrainConfig};
 use commonfate_sim::dataset::{DatasetSpec, write_dataset};
@@ -38,7 +38,7 @@ use serde::Serialize;
 
 use crate::demo::{Evaluator, SplitScore, score};
 use crate::experiments::mean_std;
-use crate::harness::collect::{CollectOptions, CollectStats, Positive, Reservoir, collect};
+use crate::harness::collect::{CollectOptions, CollectStats, Pool, PoolSet, Positive, collect};
 
 /// The learning curve and its comparisons (see the module documentation).
 #[derive(Debug, Clone, Args)]
@@ -64,7 +64,7 @@ pub struct CurveArgs {
     /// Fewest training steps of a stage.
     #[arg(long, default_value_t = 200)]
     pub min_steps: usize,
-    /// Positive examples kept in the pool (a uniform reservoir beyond; ≈ 0.45 MB each).
+    /// Positive examples kept in the pool (a uniform sample of all of them beyond; ≈ 0.45 MB each).
     #[arg(long, default_value_t = 8000)]
     pub max_images: usize,
     /// Background windows kept in the pool (small crops).
@@ -164,6 +164,9 @@ pub struct Stage {
     pub pool_positives: usize,
     /// See `pool_positives`.
     pub pool_backgrounds: usize,
+    /// Positives and background windows offered to the pool by all stages so far, of which
+    /// it keeps a uniform sample.
+    pub offered: (u64, u64),
     /// Share of the sampler's random negatives on the pool that fall on an object no label
     /// names (the sim knows), out of `unlabelled_draws`.
     pub unlabelled_rate: f64,
@@ -195,7 +198,7 @@ fn style(t: &str) -> anyhow::Result<ProgressStyle> {
 /// The share of random negatives drawn from `positives` that are near-positive for an
 /// object their label does not name, over `draws` draws.
 pub fn unlabelled_rate(
-    positives: &[Positive],
+    positives: &[Arc<Positive>],
     net: &NetConfig,
     draws: usize,
     seed: u64,
@@ -203,8 +206,7 @@ pub fn unlabelled_rate(
     if positives.is_empty() || draws == 0 {
         return Ok((0.0, 0));
     }
-    let images: Vec<TrainImage> = positives.iter().map(|p| p.image.clone()).collect();
-    let data: Arc<dyn Dataset> = Arc::new(TrainSet::from_images("pool", images));
+    let data: Arc<dyn Dataset> = Arc::new(PoolSet::new("pool", positives.to_vec(), Vec::new()));
     let mut sampler = Sampler::new(data, net, &SamplingConfig::default(), seed)?;
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let (mut hits, mut n) = (0usize, 0usize);
@@ -286,10 +288,13 @@ fn copy_dir(from: &Path, to: &Path) -> anyhow::Result<()> {
     Ok(())
 }
 
-fn pool_set(positives: &[Positive], backgrounds: &[TrainImage]) -> Arc<dyn Dataset> {
-    let mut images: Vec<TrainImage> = positives.iter().map(|p| p.image.clone()).collect();
-    images.extend(backgrounds.iter().cloned());
-    Arc::new(TrainSet::from_images("interactions", images))
+/// The pool as a training set (its examples shared, not copied).
+fn pool_set(pool: &Pool) -> Arc<dyn Dataset> {
+    Arc::new(PoolSet::new(
+        "interactions",
+        pool.positives(),
+        pool.backgrounds(),
+    ))
 }
 
 /// Runs the curve.
@@ -421,15 +426,11 @@ pub fn run(args: CurveArgs) -> anyhow::Result<()> {
             object_interval: args.object_interval,
             ..WorldConfig::default()
         },
-        // Each collection keeps no more than the pool can hold (memory stays bounded
-        // whatever the stage's size); the sample merges into the pool uniformly.
-        keep_positives: args.max_images,
-        keep_backgrounds: args.max_backgrounds,
         ..CollectOptions::default()
     };
-    let mut rng = ChaCha8Rng::seed_from_u64(args.seed ^ 0xc0ffee);
-    let mut positives: Reservoir<Positive> = Reservoir::new(args.max_images);
-    let mut backgrounds: Reservoir<TrainImage> = Reservoir::new(args.max_backgrounds);
+    // Every stage's examples are offered to one pool, a uniform sample of all of them that
+    // never holds more than its caps (memory stays bounded whatever the budgets).
+    let pool = Pool::new(args.max_images, args.max_backgrounds);
     let (mut prev, mut prev_strong) = (v0.clone(), v0.clone());
     let (mut steps_so_far, mut prev_budget) = (0usize, 0u64);
     let mut parent_of_last = v0.clone();
@@ -438,20 +439,26 @@ pub fn run(args: CurveArgs) -> anyhow::Result<()> {
         let acted_on = prev
             .file_name()
             .map_or(String::new(), |f| f.to_string_lossy().into_owned());
-        let c = collect(Some(&prev), new, args.seed * 100 + k as u64, &opts, &|n| {
-            if n % 50 == 0 {
-                crate::progress::say(
-                    &bar,
-                    format!("stage {}: interaction {}/{budget}", k + 1, prev_budget + n),
-                )
-            }
-        })?;
-        positives.merge(c.positives, c.positives_seen, &mut rng);
-        backgrounds.merge(c.backgrounds, c.backgrounds_seen, &mut rng);
+        let stats = collect(
+            Some(&prev),
+            new,
+            args.seed * 100 + k as u64,
+            &opts,
+            &pool,
+            &|n| {
+                if n % 50 == 0 {
+                    crate::progress::say(
+                        &bar,
+                        format!("stage {}: interaction {}/{budget}", k + 1, prev_budget + n),
+                    )
+                }
+            },
+        )?;
         bar.inc(1);
-        let (rate, draws) = unlabelled_rate(&positives.items, &net, 2000, args.seed)?;
+        let (rate, draws) = unlabelled_rate(&pool.positives(), &net, 2000, args.seed)?;
+        let (pool_positives, pool_backgrounds) = pool.sizes();
         let dir = models.join(format!("v{}-{budget}", k + 1));
-        let (steps, secs) = if positives.items.is_empty() {
+        let (steps, secs) = if pool_positives == 0 {
             // Nothing to train on yet: the version carries over unchanged.
             crate::progress::println(
                 &bar,
@@ -467,7 +474,7 @@ pub fn run(args: CurveArgs) -> anyhow::Result<()> {
             let secs = train_from(
                 &net,
                 &prev,
-                pool_set(&positives.items, &backgrounds.items),
+                pool_set(&pool),
                 &dir,
                 steps,
                 &args.loss,
@@ -493,9 +500,10 @@ pub fn run(args: CurveArgs) -> anyhow::Result<()> {
         stages.push(Stage {
             budget,
             acted_on,
-            stats: c.stats,
-            pool_positives: positives.items.len(),
-            pool_backgrounds: backgrounds.items.len(),
+            stats,
+            pool_positives,
+            pool_backgrounds,
+            offered: pool.seen(),
             unlabelled_rate: rate,
             unlabelled_draws: draws,
             steps,
@@ -553,7 +561,7 @@ pub fn run(args: CurveArgs) -> anyhow::Result<()> {
     let last_steps = stages
         .last()
         .map_or(args.min_steps, |s| s.steps.max(args.min_steps));
-    let seeds = if positives.items.is_empty() {
+    let seeds = if pool.positives().is_empty() {
         &[][..]
     } else {
         &args.loss_seeds[..]
@@ -571,7 +579,7 @@ pub fn run(args: CurveArgs) -> anyhow::Result<()> {
             let secs = train_from(
                 &net,
                 &parent_of_last,
-                pool_set(&positives.items, &backgrounds.items),
+                pool_set(&pool),
                 &out,
                 last_steps,
                 loss,
@@ -595,8 +603,7 @@ pub fn run(args: CurveArgs) -> anyhow::Result<()> {
             write(&stages, &points)?;
         }
     }
-    drop(positives);
-    drop(backgrounds);
+    drop(pool);
 
     // 4b. Passive pairs at an equal budget, from the same start with the same steps.
     if args.passive_budget != 0 {
@@ -682,7 +689,7 @@ pub fn markdown(r: &CurveReport) -> String {
     }
     let _ = writeln!(
         s,
-        "\n## Collection per stage\n\n| budget | acted on | interactions/s | pick success (camera 0 positive) | sim carried | failed picks' windows (all / kept) | of them on an object (all / kept) | random negatives on an unlabelled object | pool positives / backgrounds | steps |\n|---|---|---|---|---|---|---|---|---|---|"
+        "\n## Collection per stage\n\n| budget | acted on | interactions/s | pick success (camera 0 positive) | sim carried | failed picks' windows (all / kept) | of them on an object (all / kept) | random negatives on an unlabelled object | pool positives / backgrounds (of offered) | steps |\n|---|---|---|---|---|---|---|---|---|---|"
     );
     for st in &r.stages {
         let bg: u64 = st.stats.cameras.iter().map(|c| c.backgrounds).sum();
@@ -701,7 +708,7 @@ pub fn markdown(r: &CurveReport) -> String {
             .sum();
         let _ = writeln!(
             s,
-            "| {} | {} | {:.1} | {:.1} % | {:.1} % | {all} / {bg} | {:.1} % / {:.1} % | {:.1} % ({} draws) | {} / {} | {} |",
+            "| {} | {} | {:.1} | {:.1} % | {:.1} % | {all} / {bg} | {:.1} % / {:.1} % | {:.1} % ({} draws) | {} / {} (of {} / {}) | {} |",
             st.budget,
             st.acted_on,
             st.stats.rate(),
@@ -713,6 +720,8 @@ pub fn markdown(r: &CurveReport) -> String {
             st.unlabelled_draws,
             st.pool_positives,
             st.pool_backgrounds,
+            st.offered.0,
+            st.offered.1,
             st.steps
         );
     }

@@ -15,10 +15,11 @@
 
 use std::path::Path;
 use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
 use std::time::Instant;
 
 use anyhow::Context;
-use commonfate_model::data::{Instance, TrainImage};
+use commonfate_model::data::{DataInfo, Dataset, Instance, SourceInfo, TrainImage};
 use commonfate_model::proposals::{ProposalEngine, ProposalOptions};
 use commonfate_model::runtime::RuntimeOptions;
 use commonfate_proto::coco::BackgroundWindow;
@@ -35,6 +36,8 @@ use commonfate_worker::robot::{Robot, SimRobot};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
+
+use super::sample::{Sample, lock};
 
 /// How to collect.
 #[derive(Debug, Clone)]
@@ -55,13 +58,6 @@ pub struct CollectOptions {
     pub label: LabelConfig,
     /// The simulated world.
     pub world: WorldConfig,
-    /// Positives kept: a uniform sample of at most this many (`usize::MAX`: all). Each
-    /// collector thread keeps a reservoir of this size and the threads' samples merge into
-    /// one, so a collection holds at most `workers ×` this many at once. At ≈ 0.45 MB per
-    /// positive a 12,000-interaction stage would otherwise hold ~40,000 of them (18 GB).
-    pub keep_positives: usize,
-    /// Background windows kept, the same way.
-    pub keep_backgrounds: usize,
 }
 
 impl Default for CollectOptions {
@@ -75,82 +71,8 @@ impl Default for CollectOptions {
             windows: 150,
             label: LabelConfig::default(),
             world: WorldConfig::default(),
-            keep_positives: usize::MAX,
-            keep_backgrounds: usize::MAX,
         }
     }
-}
-
-/// A uniform sample of at most `cap` of the items pushed into it (reservoir sampling).
-#[derive(Debug)]
-pub struct Reservoir<T> {
-    /// The sample.
-    pub items: Vec<T>,
-    seen: u64,
-    cap: usize,
-}
-
-impl<T> Reservoir<T> {
-    /// An empty reservoir of capacity `cap`.
-    pub fn new(cap: usize) -> Self {
-        Reservoir {
-            items: Vec::new(),
-            seen: 0,
-            cap,
-        }
-    }
-
-    /// Items offered so far.
-    pub fn seen(&self) -> u64 {
-        self.seen
-    }
-
-    /// Offers one item.
-    pub fn push(&mut self, x: T, rng: &mut impl Rng) {
-        self.seen += 1;
-        if self.items.len() < self.cap {
-            self.items.push(x);
-        } else {
-            let j = rng.random_range(0..self.seen);
-            if (j as usize) < self.cap {
-                self.items[j as usize] = x;
-            }
-        }
-    }
-
-    /// Merges `sample`, a uniform sample (at least `min(seen, cap)` items) of `seen` new
-    /// items, so that the reservoir is again a uniform sample of everything offered: how many
-    /// of the kept items are new follows the hypergeometric law of drawing `cap` from old and
-    /// new together, then that many are taken at random from each side.
-    pub fn merge(&mut self, mut sample: Vec<T>, seen: u64, rng: &mut impl Rng) {
-        let total = self.seen + seen;
-        let keep = (self.cap as u64).min(total) as usize;
-        let (mut new_left, mut old_left, mut from_new) = (seen, self.seen, 0usize);
-        for _ in 0..keep {
-            if rng.random_range(0..new_left + old_left) < new_left {
-                from_new += 1;
-                new_left -= 1;
-            } else {
-                old_left -= 1;
-            }
-        }
-        let from_new = from_new.min(sample.len());
-        let from_old = (keep - from_new).min(self.items.len());
-        choose_in_place(&mut self.items, from_old, rng);
-        choose_in_place(&mut sample, from_new, rng);
-        self.items.extend(sample);
-        self.seen = total;
-    }
-}
-
-/// Keeps `k` of `v`'s items, chosen uniformly at random (partial Fisher–Yates).
-fn choose_in_place<T>(v: &mut Vec<T>, k: usize, rng: &mut impl Rng) {
-    let n = v.len();
-    for i in 0..k.min(n) {
-        let j = rng.random_range(i..n);
-        v.swap(i, j);
-    }
-    v.truncate(k);
 }
 
 /// One camera's tally against the sim's truth.
@@ -272,38 +194,124 @@ pub struct Positive {
     pub unlabelled: Vec<Instance>,
 }
 
-/// What one collection produced.
-#[derive(Debug, Default)]
-pub struct Collected {
-    /// Positive examples: all of them, or a uniform sample of each thread's when
-    /// [`CollectOptions::keep_positives`] is smaller.
-    pub positives: Vec<Positive>,
-    /// How many positives the collection produced.
-    pub positives_seen: u64,
-    /// Failed picks: one background crop per camera (sampled the same way).
-    pub backgrounds: Vec<TrainImage>,
-    /// How many background windows the collection produced.
-    pub backgrounds_seen: u64,
-    /// Statistics.
-    pub stats: CollectStats,
+/// The examples a run keeps: a uniform sample of at most `positives_cap` of every positive
+/// and of at most `background_cap` of every background window its collections produced
+/// ([`Sample`], shared by the collector threads). Memory stays at the caps however many
+/// interactions the run collects; one pool carries over from stage to stage.
+#[derive(Debug)]
+pub struct Pool {
+    positives: Mutex<Sample<Arc<Positive>>>,
+    backgrounds: Mutex<Sample<Arc<TrainImage>>>,
+}
+
+impl Pool {
+    /// An empty pool.
+    pub fn new(positives_cap: usize, background_cap: usize) -> Self {
+        Pool {
+            positives: Mutex::new(Sample::new(positives_cap)),
+            backgrounds: Mutex::new(Sample::new(background_cap)),
+        }
+    }
+
+    /// The kept positives, in the order of their sampling keys (the same for the same seeds).
+    pub fn positives(&self) -> Vec<Arc<Positive>> {
+        lock(&self.positives).items().into_iter().cloned().collect()
+    }
+
+    /// The kept background windows, the same way.
+    pub fn backgrounds(&self) -> Vec<Arc<TrainImage>> {
+        lock(&self.backgrounds)
+            .items()
+            .into_iter()
+            .cloned()
+            .collect()
+    }
+
+    /// Positives and background windows kept.
+    pub fn sizes(&self) -> (usize, usize) {
+        (lock(&self.positives).len(), lock(&self.backgrounds).len())
+    }
+
+    /// Positives and background windows offered so far (kept or not).
+    pub fn seen(&self) -> (u64, u64) {
+        (lock(&self.positives).seen(), lock(&self.backgrounds).seen())
+    }
+}
+
+/// A training set over pooled examples that shares their images instead of copying them:
+/// the positives' images first, then the background windows.
+pub struct PoolSet {
+    name: String,
+    positives: Vec<Arc<Positive>>,
+    backgrounds: Vec<Arc<TrainImage>>,
+}
+
+impl PoolSet {
+    /// The set of `positives` and `backgrounds` (e.g. a [`Pool`]'s), named `name` in
+    /// `train.json`.
+    pub fn new(
+        name: impl Into<String>,
+        positives: Vec<Arc<Positive>>,
+        backgrounds: Vec<Arc<TrainImage>>,
+    ) -> Self {
+        PoolSet {
+            name: name.into(),
+            positives,
+            backgrounds,
+        }
+    }
+}
+
+impl Dataset for PoolSet {
+    fn len(&self) -> usize {
+        self.positives.len() + self.backgrounds.len()
+    }
+
+    fn image(&self, i: usize) -> &TrainImage {
+        match i.checked_sub(self.positives.len()) {
+            None => &self.positives[i].image,
+            Some(j) => &self.backgrounds[j],
+        }
+    }
+
+    fn info(&self) -> DataInfo {
+        let images = || {
+            self.positives
+                .iter()
+                .map(|p| &p.image)
+                .chain(self.backgrounds.iter().map(|b| &**b))
+        };
+        DataInfo {
+            sources: vec![SourceInfo::Memory {
+                name: self.name.clone(),
+                images: self.len(),
+            }],
+            images: self.len(),
+            objects: images().map(|i| i.objects.len()).sum(),
+            negatives: images().map(|i| i.negatives.len()).sum(),
+        }
+    }
 }
 
 /// `n` interactions by `opts.workers` sim robots acting on `model`'s hypotheses (`None`:
-/// every pick explores at random). `seed` fixes the worlds and the policies; `progress` is
-/// called with the number done so far.
+/// every pick explores at random); their positives and background windows are offered to
+/// `pool`. `seed` fixes the worlds, the policies and the sampling keys, so the pool keeps
+/// the same examples however the threads interleave; `progress` is called with the number
+/// done so far.
 pub fn collect(
     model: Option<&Path>,
     n: u64,
     seed: u64,
     opts: &CollectOptions,
+    pool: &Pool,
     progress: &(dyn Fn(u64) + Sync),
-) -> anyhow::Result<Collected> {
+) -> anyhow::Result<CollectStats> {
     if opts.workers == 0 {
         anyhow::bail!("at least one collector thread is needed");
     }
     let started = Instant::now();
     let done = AtomicU64::new(0);
-    let results: Vec<anyhow::Result<Collected>> = std::thread::scope(|s| {
+    let results: Vec<anyhow::Result<CollectStats>> = std::thread::scope(|s| {
         let handles: Vec<_> = (0..opts.workers)
             .map(|k| {
                 let share =
@@ -316,6 +324,7 @@ pub fn collect(
                         seed.wrapping_mul(1000).wrapping_add(k as u64),
                         k,
                         opts,
+                        pool,
                         &|| progress(done.fetch_add(1, Ordering::Relaxed) + 1),
                     )
                 })
@@ -329,23 +338,12 @@ pub fn collect(
             })
             .collect()
     });
-    let mut out = Collected::default();
-    let mut positives = Reservoir::new(opts.keep_positives);
-    let mut backgrounds = Reservoir::new(opts.keep_backgrounds);
-    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x6d65_7267_6500);
+    let mut stats = CollectStats::default();
     for r in results {
-        let r = r?;
-        // Each thread's sample is uniform over its own stream: merged, uniform over all.
-        positives.merge(r.positives, r.positives_seen, &mut rng);
-        backgrounds.merge(r.backgrounds, r.backgrounds_seen, &mut rng);
-        out.stats.add(&r.stats);
+        stats.add(&r?);
     }
-    out.positives_seen = positives.seen();
-    out.positives = positives.items;
-    out.backgrounds_seen = backgrounds.seen();
-    out.backgrounds = backgrounds.items;
-    out.stats.seconds = started.elapsed().as_secs_f64();
-    Ok(out)
+    stats.seconds = started.elapsed().as_secs_f64();
+    Ok(stats)
 }
 
 fn iou(a: &Mask, b: &Mask) -> f64 {
@@ -358,8 +356,9 @@ fn collect_one(
     seed: u64,
     k: usize,
     opts: &CollectOptions,
+    pool: &Pool,
     tick: &dyn Fn(),
-) -> anyhow::Result<Collected> {
+) -> anyhow::Result<CollectStats> {
     let engine = model
         .map(|m| {
             ProposalEngine::load(m, &RuntimeOptions { threads: 1 })
@@ -379,16 +378,11 @@ fn collect_one(
         windows: opts.windows,
         ..ProposalOptions::default()
     };
-    let mut out = Collected {
-        stats: CollectStats {
-            cameras: vec![CameraStats::default(); opts.cameras],
-            ..CollectStats::default()
-        },
-        ..Collected::default()
+    let mut stats = CollectStats {
+        cameras: vec![CameraStats::default(); opts.cameras],
+        ..CollectStats::default()
     };
-    // A uniform sample of this thread's stream, as large as the collection keeps.
-    let mut positives = Reservoir::new(opts.keep_positives);
-    let mut backgrounds = Reservoir::new(opts.keep_backgrounds);
+    // The sampling keys of this thread's offers to the pool.
     let mut keep_rng = ChaCha8Rng::seed_from_u64(seed ^ 0x0005_a4b1_e000);
     let mut since_reset = 0u32;
     for i in 0..n {
@@ -398,22 +392,22 @@ fn collect_one(
             since_reset = 0;
         }
         robot.prepare()?;
-        out.stats.robot_seconds += t.elapsed().as_secs_f64();
+        stats.robot_seconds += t.elapsed().as_secs_f64();
         let t = Instant::now();
         let before: Vec<_> = (0..opts.cameras)
             .map(|c| robot.capture_rgb(c))
             .collect::<Result<_, _>>()?;
-        out.stats.capture_seconds += t.elapsed().as_secs_f64();
+        stats.capture_seconds += t.elapsed().as_secs_f64();
         let t = Instant::now();
         let truth_before: Vec<_> = (0..opts.cameras)
             .map(|c| robot.world().ground_truth(c))
             .collect();
-        out.stats.truth_seconds += t.elapsed().as_secs_f64();
+        stats.truth_seconds += t.elapsed().as_secs_f64();
         let hyps = match &engine {
             Some(e) => {
                 let t = Instant::now();
                 let set = e.propose(&before[policy_cfg.primary_camera], &seg_opts)?;
-                out.stats.segment_seconds += t.elapsed().as_secs_f64();
+                stats.segment_seconds += t.elapsed().as_secs_f64();
                 Some(commonfate_server::http::segment::hypotheses(&set))
             }
             None => None,
@@ -434,12 +428,12 @@ fn collect_one(
         let t_lifted = t.elapsed().as_secs_f64();
         let t = Instant::now();
         robot.place(plan.place_arena)?;
-        out.stats.robot_seconds += t_pick + t.elapsed().as_secs_f64();
+        stats.robot_seconds += t_pick + t.elapsed().as_secs_f64();
         let t = Instant::now();
         let after: Vec<_> = (0..opts.cameras)
             .map(|c| robot.capture_rgb(c))
             .collect::<Result<_, _>>()?;
-        out.stats.capture_seconds += t_lifted + t.elapsed().as_secs_f64();
+        stats.capture_seconds += t_lifted + t.elapsed().as_secs_f64();
         since_reset += 1;
         let carried_id: Option<u32> = match feedback.tags.get("sim_outcome").map(String::as_str) {
             Some("grasped" | "grasped_with_neighbour") => {
@@ -451,14 +445,14 @@ fn collect_one(
             Some("nudged") => feedback.tags.get("sim_object").and_then(|o| o.parse().ok()),
             _ => None,
         };
-        out.stats.interactions += 1;
-        out.stats.carried += u64::from(carried_id.is_some());
+        stats.interactions += 1;
+        stats.carried += u64::from(carried_id.is_some());
         let (model_version, hypothesis) = match plan.source {
             PickSource::Hypothesis {
                 model_version,
                 hypothesis,
             } => {
-                out.stats.on_hypothesis += 1;
+                stats.on_hypothesis += 1;
                 (Some(model_version), Some(hypothesis))
             }
             PickSource::Explore => (None, None),
@@ -527,7 +521,7 @@ fn collect_one(
             .collect();
         let all_windows = background_windows(&meta, &untouched);
         let windows = background_windows(&meta, &facts);
-        out.stats.label_seconds += t.elapsed().as_secs_f64();
+        stats.label_seconds += t.elapsed().as_secs_f64();
         let t = Instant::now();
         let truth_after: Vec<_> = if examples.iter().any(|ex| ex[1].outcome == Outcome::Positive) {
             (0..opts.cameras)
@@ -536,9 +530,9 @@ fn collect_one(
         } else {
             Vec::new()
         };
-        out.stats.truth_seconds += t.elapsed().as_secs_f64();
+        stats.truth_seconds += t.elapsed().as_secs_f64();
         for (c, ex) in examples.into_iter().enumerate() {
-            let st = &mut out.stats.cameras[c];
+            let st = &mut stats.cameras[c];
             st.carried += u64::from(carried_id.is_some());
             for e in ex {
                 // A positive pick of a push, whether or not the labeler marks it `not_held`.
@@ -576,11 +570,6 @@ fn collect_one(
                         (&after[c], &truth_after[c])
                     }
                 };
-                // The object the label found: the true mask it overlaps most.
-                let best = truth
-                    .iter()
-                    .map(|(id, m)| (*id, iou(&mask, m)))
-                    .max_by(|a, b| a.1.total_cmp(&b.1));
                 if e.kind == ExampleKind::Pick
                     && let Some(id) = carried_id
                     && let Some((_, m)) = truth.iter().find(|(o, _)| *o == id)
@@ -588,28 +577,35 @@ fn collect_one(
                     st.pick_iou_sum += iou(&mask, m);
                     st.pick_iou_n += 1;
                 }
-                let named = best.filter(|b| b.1 > 0.0).map(|b| b.0);
-                let unlabelled = truth
-                    .iter()
-                    .filter(|(id, _)| Some(*id) != named)
-                    .filter_map(|(_, m)| Instance::from_mask(m))
-                    .collect();
-                let image = TrainImage::new(
-                    format!("fast-{k}-{i:07}-c{c}-{}", e.kind.as_str()),
-                    img.clone(),
-                    std::slice::from_ref(&mask),
-                );
-                positives.push(
-                    Positive {
+                // Built only when the pool keeps it (building copies the image).
+                let make = || {
+                    // The object the label found: the true mask it overlaps most.
+                    let named = truth
+                        .iter()
+                        .map(|(id, m)| (*id, iou(&mask, m)))
+                        .max_by(|a, b| a.1.total_cmp(&b.1))
+                        .filter(|b| b.1 > 0.0)
+                        .map(|b| b.0);
+                    let unlabelled = truth
+                        .iter()
+                        .filter(|(id, _)| Some(*id) != named)
+                        .filter_map(|(_, m)| Instance::from_mask(m))
+                        .collect();
+                    let image = TrainImage::new(
+                        format!("fast-{k}-{i:07}-c{c}-{}", e.kind.as_str()),
+                        img.clone(),
+                        std::slice::from_ref(&mask),
+                    );
+                    Arc::new(Positive {
                         image: if e.reason == Reason::NotHeld {
                             image.score_only()
                         } else {
                             image
                         },
                         unlabelled,
-                    },
-                    &mut keep_rng,
-                );
+                    })
+                };
+                Sample::offer_shared(&pool.positives, keep_rng.random(), make);
             }
             let on_object = |w: &BackgroundWindow| {
                 let (x, y) = (w.center[0].floor() as i64, w.center[1].floor() as i64);
@@ -628,85 +624,60 @@ fn collect_one(
             if let Some(w) = windows.get(&(c as u32)) {
                 st.backgrounds += 1;
                 st.backgrounds_on_object += u64::from(on_object(w));
-                backgrounds.push(
-                    TrainImage::background(
+                Sample::offer_shared(&pool.backgrounds, keep_rng.random(), || {
+                    Arc::new(TrainImage::background(
                         format!("fast-{k}-{i:07}-c{c}-background"),
                         &before[c],
                         *w,
                         64.0,
-                    ),
-                    &mut keep_rng,
-                );
+                    ))
+                });
             }
         }
         tick();
     }
-    out.positives_seen = positives.seen();
-    out.positives = positives.items;
-    out.backgrounds_seen = backgrounds.seen();
-    out.backgrounds = backgrounds.items;
-    Ok(out)
+    Ok(stats)
 }
 
 #[cfg(test)]
-mod reservoir_tests {
-    use super::Reservoir;
-    use rand::SeedableRng;
-    use rand_chacha::ChaCha8Rng;
+mod tests {
+    use super::{CollectOptions, Pool, PoolSet, collect};
+    use commonfate_model::data::Dataset;
 
-    /// Stages of 3000, 1000 and 12,000 items, each sampled to at most the pool's size before
-    /// merging, leave a uniform sample of all 16,000: each stage's share of the pool is its
-    /// share of the items.
+    /// Two runs with the same seed on two threads leave the same examples in the pool, in
+    /// the same order, however the threads interleaved; the pool holds no more than its caps,
+    /// counts every offer, and the set over it lists the positives, then the windows.
     #[test]
-    fn merged_stages_are_a_uniform_sample_of_everything() {
-        let mut rng = ChaCha8Rng::seed_from_u64(3);
-        let mut pool: Reservoir<u32> = Reservoir::new(2000);
-        let mut next = 0u32;
-        for n in [3000u32, 1000, 12_000] {
-            let mut stage = Reservoir::new(2000);
-            for _ in 0..n {
-                stage.push(next, &mut rng);
-                next += 1;
-            }
-            assert!(stage.items.len() <= 2000);
-            let seen = stage.seen();
-            pool.merge(stage.items, seen, &mut rng);
-            assert_eq!(pool.items.len(), 2000);
-        }
-        assert_eq!(pool.seen(), 16_000);
-        let mut sorted = pool.items.clone();
-        sorted.sort_unstable();
-        sorted.dedup();
-        assert_eq!(sorted.len(), 2000, "no item twice");
-        let share = |lo: u32, hi: u32| {
-            pool.items
-                .iter()
-                .filter(|&&x| (lo..hi).contains(&x))
-                .count() as f64
-                / 2000.0
+    fn a_seeded_collection_fills_the_pool_with_the_same_examples() {
+        let opts = CollectOptions {
+            workers: 2,
+            cameras: 1,
+            ..CollectOptions::default()
         };
-        // Expected 0.1875, 0.0625, 0.75 (binomial sd ≤ 0.01).
-        assert!((share(0, 3000) - 0.1875).abs() < 0.04, "{}", share(0, 3000));
+        let run = || {
+            let pool = Pool::new(3, 2);
+            let stats = collect(None, 20, 7, &opts, &pool, &|_| {}).unwrap();
+            (pool, stats)
+        };
+        let ((a, stats), (b, _)) = (run(), run());
+        let names = |p: &Pool| {
+            let pos: Vec<String> = p.positives().iter().map(|x| x.image.name.clone()).collect();
+            let bg: Vec<String> = p.backgrounds().iter().map(|x| x.name.clone()).collect();
+            (pos, bg)
+        };
+        assert_eq!(names(&a), names(&b));
+        let cam = &stats.cameras[0];
+        let offered = (cam.pick_positive + cam.place_positive, cam.backgrounds);
+        assert_eq!(a.seen(), offered);
         assert!(
-            (share(3000, 4000) - 0.0625).abs() < 0.03,
-            "{}",
-            share(3000, 4000)
+            offered.0 > 3 && offered.1 > 2,
+            "20 random picks: {offered:?}"
         );
-        assert!(
-            (share(4000, 16_000) - 0.75).abs() < 0.04,
-            "{}",
-            share(4000, 16_000)
-        );
-    }
-
-    #[test]
-    fn a_pool_under_its_capacity_keeps_everything() {
-        let mut rng = ChaCha8Rng::seed_from_u64(1);
-        let mut pool: Reservoir<u32> = Reservoir::new(100);
-        pool.merge((0..30).collect(), 30, &mut rng);
-        pool.merge((30..70).collect(), 40, &mut rng);
-        let mut v = pool.items.clone();
-        v.sort_unstable();
-        assert_eq!(v, (0..70).collect::<Vec<_>>());
+        assert_eq!(a.sizes(), (3, 2));
+        let set = PoolSet::new("pool", a.positives(), a.backgrounds());
+        assert_eq!(set.len(), 5);
+        assert_eq!(set.image(0).name, names(&a).0[0]);
+        assert_eq!(set.image(3).name, names(&a).1[0]);
+        assert_eq!(set.info().negatives, 2, "one window per background crop");
     }
 }

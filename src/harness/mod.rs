@@ -6,6 +6,7 @@
 //! curve`).
 
 pub mod collect;
+pub mod sample;
 
 use std::path::PathBuf;
 use std::time::Duration;
