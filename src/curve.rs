@@ -9,9 +9,10 @@
 //!    the sim robots collect the new interactions on the previous version's hypotheses
 //!    through the fast in-process path ([`crate::harness::collect`]), the examples join a pool
 //!    (every positive and every failed pick's background window; past `--max-images` a
-//!    uniform sample of all of them, [`crate::harness::sample`]), and the next version trains *from the previous one* for steps in
-//!    proportion to the new interactions. Every version is scored on both splits, with the
-//!    robots' pick success on it and test recall at precision ≥ 0.5.
+//!    uniform sample of all of them, [`crate::harness::sample`]), and the next version
+//!    trains *from the previous one* for steps in proportion to the new interactions. Every
+//!    version is scored on both splits, with the robots' pick success on it and test recall
+//!    at precision ≥ 0.5.
 //! 4. Beside it: strong supervision on as many sim scenes with every mask (same steps,
 //!    same chain), CE vs RSL at the largest budget over `--loss-seeds` (the last stage
 //!    retrained from the same parent), and passive pairs at `--passive-budget` against the
@@ -64,7 +65,7 @@ pub struct CurveArgs {
     /// Fewest training steps of a stage.
     #[arg(long, default_value_t = 200)]
     pub min_steps: usize,
-    /// Positive examples kept in the pool (a uniform sample of all of them beyond; ≈ 0.45 MB each).
+    /// Positive examples kept in the pool (beyond, a uniform sample of all; ≈ 0.45 MB each).
     #[arg(long, default_value_t = 8000)]
     pub max_images: usize,
     /// Background windows kept in the pool (small crops).
