@@ -562,7 +562,7 @@ pub fn run(args: CurveArgs) -> anyhow::Result<()> {
     let last_steps = stages
         .last()
         .map_or(args.min_steps, |s| s.steps.max(args.min_steps));
-    let seeds = if pool.positives().is_empty() {
+    let seeds = if pool.sizes().0 == 0 {
         &[][..]
     } else {
         &args.loss_seeds[..]
