@@ -15,7 +15,8 @@
 //!    at precision ≥ 0.5.
 //! 4. Beside it: strong supervision on as many sim scenes with every mask (same steps,
 //!    same chain), CE vs RSL at the largest budget over `--loss-seeds` (the last stage
-//!    retrained from the same parent), and passive pairs at `--passive-budget` against the
+//!    retrained from the same parent; the chain's own loss at `--seed` is its last stage),
+//!    and passive pairs at `--passive-budget` against the
 //!    active version of that budget.
 //!
 //! Writes `OUT/curve.json`, `OUT/curve.md` and `OUT/curve-ap30.png`, `OUT/curve-ap50.png`.
@@ -574,8 +575,34 @@ pub fn run(args: CurveArgs) -> anyhow::Result<()> {
     if args.ablate_windows {
         variants.push(("rsl-no-windows", "rsl", 0.0));
     }
+    // The chain's own last stage is one of the variants when it trained with the same
+    // loss, seed and windows from the same parent for the same steps: the same training,
+    // so its scores are taken instead of training it again.
+    let chain_last = match stages.last() {
+        Some(st) if st.steps == last_steps => points
+            .iter()
+            .rev()
+            .find(|p| p.chain == "active" && p.budget == last)
+            .cloned(),
+        _ => None,
+    };
     for &seed in seeds {
         for &(name, loss, fraction) in &variants {
+            if let Some(p) = chain_last.as_ref().filter(|_| {
+                loss == args.loss && seed == args.seed && fraction == args.background_fraction
+            }) {
+                crate::progress::println(
+                    &bar,
+                    format!("{name} seed {seed} at {last}: the active chain's last stage"),
+                );
+                points.push(Point {
+                    chain: format!("loss-{name}"),
+                    ..p.clone()
+                });
+                bar.inc(1);
+                write(&stages, &points)?;
+                continue;
+            }
             let out = models.join(format!("loss-{name}-seed{seed}"));
             let secs = train_from(
                 &net,

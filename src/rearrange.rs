@@ -4,14 +4,17 @@
 //! Each episode the sim makes a scene (test objects on test backgrounds, never seen in
 //! training) and a copy of it with 1–3 objects displaced, whose camera-0 image is the
 //! target. The agent, seeing only images:
-//! 1. segments the target image once and the current image before every interaction;
+//! 1. segments the target image once and the current image before every interaction, into
+//!    the first `--candidates` hypotheses of the segmenter;
 //! 2. describes each segment: an RGB histogram (4×4×4 bins) of its pixels, its area and,
 //!    from the learned model, the trunk's features pooled inside the mask
 //!    (`POST /segment?embed=true`);
 //! 3. keeps the segments that lie where the current and the target image differ (at least
 //!    `--min-changed` of a segment's pixels differ by more than [`CHANGE_THRESHOLD`] in some
 //!    channel): a segment on unchanged background, or on an object already in place, has
-//!    nothing to do;
+//!    nothing to do; of each image's changed segments, the first `--max-segments` (the
+//!    segmenter's best) are kept, so the segments on the displaced objects are not crowded
+//!    out by better-scored ones elsewhere;
 //! 4. matches current to target segments with an optimal assignment (Kuhn–Munkres, from the
 //!    `pathfinding` crate), pairs costlier than `--max-match-cost` left unmatched;
 //! 5. of the matched pairs whose centroids are more than `--tolerance` px apart, moves the
@@ -81,8 +84,13 @@ pub struct RearrangeArgs {
     /// Segment pairs costlier than this (0..1) are not matched.
     #[arg(long, default_value_t = 0.5)]
     pub max_match_cost: f64,
-    /// Hypotheses asked of the learned model per image.
-    #[arg(long, default_value_t = 15)]
+    /// Hypotheses asked of the segmenter (learned or bottom-up) per image, in its score
+    /// order; at most 100 (`POST /segment`'s limit).
+    #[arg(long, default_value_t = 100, value_parser = clap::value_parser!(u32).range(1..=100))]
+    pub candidates: u32,
+    /// Of an image's candidates on changed pixels (see --min-changed), the first this many
+    /// are matched. With --min-changed 0 they are simply the first this many candidates.
+    #[arg(long, default_value_t = 15, value_parser = clap::value_parser!(u32).range(1..))]
     pub max_segments: u32,
     /// Only segments with at least this share (0..1) of their pixels where the current and
     /// the target image differ are matched and moved; 0 matches every segment.
@@ -297,6 +305,9 @@ pub struct EpisodeConfig {
     /// Share of a segment's pixels that must differ between the current and the target
     /// image for it to be matched (0: every segment).
     pub min_changed: f64,
+    /// Of each image's segments that pass `min_changed`, the first this many (in the
+    /// segmenter's order) are matched.
+    pub max_segments: usize,
 }
 
 /// How one episode went.
@@ -342,8 +353,14 @@ pub fn run_episode(
         let live = |s: &Segment| {
             cfg.min_changed <= 0.0 || changed_share(&s.mask, &changed) >= cfg.min_changed
         };
-        let cur_idx: Vec<usize> = (0..current.len()).filter(|&i| live(&current[i])).collect();
-        let goal_idx: Vec<usize> = (0..goals.len()).filter(|&i| live(&goals[i])).collect();
+        let first_live = |segs: &[Segment]| -> Vec<usize> {
+            (0..segs.len())
+                .filter(|&i| live(&segs[i]))
+                .take(cfg.max_segments)
+                .collect()
+        };
+        let cur_idx = first_live(&current);
+        let goal_idx = first_live(&goals);
         let cost: Vec<Vec<f64>> = cur_idx
             .iter()
             .map(|&c| {
@@ -499,6 +516,7 @@ pub fn run(args: RearrangeArgs) -> anyhow::Result<()> {
         tolerance: args.tolerance,
         max_match_cost: args.max_match_cost,
         min_changed: args.min_changed,
+        max_segments: args.max_segments as usize,
     };
     let bar = ProgressBar::new((args.episodes * args.methods.len()) as u64);
     bar.set_style(
@@ -512,7 +530,7 @@ pub fn run(args: RearrangeArgs) -> anyhow::Result<()> {
                 let mut cc =
                     ClientConfig::new(args.server.clone().unwrap_or_default(), args.token.clone());
                 cc.segment = SegmentQuery {
-                    max: args.max_segments,
+                    max: args.candidates,
                     embed: true,
                     ..SegmentQuery::default()
                 };
@@ -521,7 +539,7 @@ pub fn run(args: RearrangeArgs) -> anyhow::Result<()> {
             }
             "oracle" => Box::new(Oracle),
             _ => Box::new(BottomUp(BottomUpOptions {
-                max: args.max_segments as usize,
+                max: args.candidates as usize,
                 ..BottomUpOptions::default()
             })),
         };
@@ -571,9 +589,15 @@ pub fn run(args: RearrangeArgs) -> anyhow::Result<()> {
 
 fn markdown(args: &RearrangeArgs, results: &[MethodResult]) -> String {
     let mut s = format!(
-        "Rearrangement, {} episodes (seed {}), success = every object within {} px, at most {} interactions, segments matched with at least {} of their pixels changed\n\n\
+        "Rearrangement, {} episodes (seed {}), success = every object within {} px, at most {} interactions, of {} candidates per image the first {} with at least {} of their pixels changed matched\n\n\
          | segmentation | success rate | mean interactions | failures (cap / not moved / misplaced) |\n|---|---|---|---|\n",
-        args.episodes, args.seed, args.tolerance, args.max_interactions, args.min_changed
+        args.episodes,
+        args.seed,
+        args.tolerance,
+        args.max_interactions,
+        args.candidates,
+        args.max_segments,
+        args.min_changed
     );
     for r in results {
         let count = |m: &str| {
@@ -666,6 +690,7 @@ mod tests {
             max_match_cost: 1.0,
             // The stuck square lies on unchanged background: match it anyway.
             min_changed: 0.0,
+            max_segments: 15,
         };
         let mut seg = Stuck { calls: 0 };
         let (ep, images) = run_episode(&mut seg, &mut world, &target, &cfg).unwrap();
@@ -717,12 +742,67 @@ mod tests {
             tolerance: 15.0,
             max_match_cost: 1.0,
             min_changed: 0.3,
+            max_segments: 15,
         };
         let mut seg = Stuck { calls: 0 };
         let (ep, _) = run_episode(&mut seg, &mut world, &target, &cfg).unwrap();
         assert_eq!(ep.interactions, 0);
         assert_eq!(world.interactions(), 0);
         assert_eq!(ep.failure.as_deref(), Some("not-moved"));
+    }
+
+    /// The oracle's masks behind `decoys` better-ranked squares on the unchanged top-left
+    /// corner of the image.
+    struct Crowded {
+        decoys: u32,
+    }
+
+    impl Segmenter for Crowded {
+        fn segment(&mut self, img: &RgbImage, world: &World) -> anyhow::Result<Vec<Segment>> {
+            let mut out: Vec<Segment> = (0..self.decoys)
+                .filter_map(|k| {
+                    let x0 = 2 * k;
+                    let m = Mask::from_fn(img.width(), img.height(), |x, y| {
+                        (x0..x0 + 12).contains(&x) && y < 12
+                    });
+                    Segment::describe(img, m, None)
+                })
+                .collect();
+            out.extend(Oracle.segment(img, world)?);
+            Ok(out)
+        }
+    }
+
+    #[test]
+    fn the_segment_cap_applies_to_the_changed_segments_only() {
+        // 20 decoys on unchanged pixels rank above the real objects. Capped at 15 before the
+        // change filter the agent would see only decoys; capped after it, it sees the objects.
+        let mut solved = None;
+        for i in 0..6 {
+            let (mut world, target, _) = episode_worlds(11, i);
+            let img = world.capture(0);
+            let corner = Mask::from_fn(img.width(), img.height(), |x, y| x < 50 && y < 12);
+            let changed = changed_pixels(&img, &clone_world(&target).capture(0), CHANGE_THRESHOLD);
+            assert_eq!(changed_share(&corner, &changed), 0.0, "episode {i}");
+            let cfg = EpisodeConfig {
+                max_interactions: 10,
+                tolerance: 15.0,
+                max_match_cost: 0.5,
+                min_changed: 0.3,
+                max_segments: 15,
+            };
+            let (plain, _) = run_episode(&mut Oracle, &mut world.clone(), &target, &cfg).unwrap();
+            if !plain.success {
+                continue;
+            }
+            let (crowded, _) =
+                run_episode(&mut Crowded { decoys: 20 }, &mut world, &target, &cfg).unwrap();
+            solved = Some((plain.interactions, crowded.interactions, crowded.success));
+            break;
+        }
+        let (plain, crowded, success) = solved.expect("the oracle solves one of 6 episodes");
+        assert!(success);
+        assert_eq!(plain, crowded);
     }
 
     #[test]
@@ -734,6 +814,7 @@ mod tests {
             tolerance: 15.0,
             max_match_cost: 0.5,
             min_changed: 0.3,
+            max_segments: 15,
         };
         let mut wins = 0;
         for i in 0..4 {

@@ -1,6 +1,7 @@
 //! `bench curve` end to end on tiny settings through the real binary: passive pretraining,
 //! two stages of the active loop through the fast collection path, the strong chain, CE vs
-//! RSL at the last budget, passive pairs, bottom-up, and the report files.
+//! RSL at the last budget (RSL at the chain's seed being its last stage), passive pairs,
+//! bottom-up, and the report files.
 
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
@@ -57,6 +58,19 @@ fn tiny_curve_finishes_and_writes_its_tables() {
     assert_eq!(chains("loss-ce"), 1);
     assert_eq!(chains("loss-rsl"), 1);
     assert_eq!(chains("passive-pairs"), 1);
+    // RSL at seed 1 is the chain's own last stage (the default loss and seed): taken over,
+    // training seconds and all, not trained again.
+    let last = |c: &str| {
+        points
+            .iter()
+            .rfind(|p| p["chain"] == c)
+            .unwrap_or_else(|| panic!("no {c} point"))
+    };
+    let (chain, rsl) = (last("active"), last("loss-rsl"));
+    assert_eq!(rsl["budget"], 24);
+    for key in ["test", "val", "train_seconds", "steps"] {
+        assert_eq!(rsl[key], chain[key], "{key}: {report}");
+    }
     let stages = report["stages"].as_array().expect("stages");
     assert_eq!(stages.len(), 2);
     assert_eq!(stages[0]["stats"]["interactions"], 12);
