@@ -16,8 +16,7 @@
 //! 4. Beside it: strong supervision on as many sim scenes with every mask (same steps,
 //!    same chain), CE vs RSL at the largest budget over `--loss-seeds` (the last stage
 //!    retrained from the same parent; the chain's own loss at `--seed` is its last stage),
-//!    and passive pairs at `--passive-budget` against the
-//!    active version of that budget.
+//!    and passive pairs at `--passive-budget` against the active version of that budget.
 //!
 //! Writes `OUT/curve.json`, `OUT/curve.md` and `OUT/curve-ap30.png`, `OUT/curve-ap50.png`.
 
