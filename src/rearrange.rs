@@ -623,6 +623,18 @@ fn markdown(args: &RearrangeArgs, results: &[MethodResult]) -> String {
 mod tests {
     use super::*;
 
+    /// The CLI's caps (10 interactions, 15 px, 15 segments) with the given matching
+    /// threshold and change filter.
+    fn config(max_match_cost: f64, min_changed: f64) -> EpisodeConfig {
+        EpisodeConfig {
+            max_interactions: 10,
+            tolerance: 15.0,
+            max_match_cost,
+            min_changed,
+            max_segments: 15,
+        }
+    }
+
     #[test]
     fn matching_finds_the_optimal_assignment_and_drops_costly_pairs() {
         // Greedy would take (0, 0) at 0.1 and then be forced into (1, 1) at 0.9; the optimum
@@ -684,14 +696,8 @@ mod tests {
     #[test]
     fn episodes_stop_at_the_interaction_cap() {
         let (mut world, target, _) = episode_worlds(5, 1);
-        let cfg = EpisodeConfig {
-            max_interactions: 10,
-            tolerance: 15.0,
-            max_match_cost: 1.0,
-            // The stuck square lies on unchanged background: match it anyway.
-            min_changed: 0.0,
-            max_segments: 15,
-        };
+        // The stuck square lies on unchanged background: match it anyway.
+        let cfg = config(1.0, 0.0);
         let mut seg = Stuck { calls: 0 };
         let (ep, images) = run_episode(&mut seg, &mut world, &target, &cfg).unwrap();
         assert_eq!(ep.interactions, 10);
@@ -737,13 +743,7 @@ mod tests {
         });
         let changed = changed_pixels(&img, &clone_world(&target).capture(0), CHANGE_THRESHOLD);
         assert!(changed_share(&square, &changed) < 0.3);
-        let cfg = EpisodeConfig {
-            max_interactions: 10,
-            tolerance: 15.0,
-            max_match_cost: 1.0,
-            min_changed: 0.3,
-            max_segments: 15,
-        };
+        let cfg = config(1.0, 0.3);
         let mut seg = Stuck { calls: 0 };
         let (ep, _) = run_episode(&mut seg, &mut world, &target, &cfg).unwrap();
         assert_eq!(ep.interactions, 0);
@@ -777,6 +777,7 @@ mod tests {
     fn the_segment_cap_applies_to_the_changed_segments_only() {
         // 20 decoys on unchanged pixels rank above the real objects. Capped at 15 before the
         // change filter the agent would see only decoys; capped after it, it sees the objects.
+        let cfg = config(0.5, 0.3);
         let mut solved = None;
         for i in 0..6 {
             let (mut world, target, _) = episode_worlds(11, i);
@@ -784,13 +785,6 @@ mod tests {
             let corner = Mask::from_fn(img.width(), img.height(), |x, y| x < 50 && y < 12);
             let changed = changed_pixels(&img, &clone_world(&target).capture(0), CHANGE_THRESHOLD);
             assert_eq!(changed_share(&corner, &changed), 0.0, "episode {i}");
-            let cfg = EpisodeConfig {
-                max_interactions: 10,
-                tolerance: 15.0,
-                max_match_cost: 0.5,
-                min_changed: 0.3,
-                max_segments: 15,
-            };
             let (plain, _) = run_episode(&mut Oracle, &mut world.clone(), &target, &cfg).unwrap();
             if !plain.success {
                 continue;
@@ -809,13 +803,7 @@ mod tests {
     fn the_oracle_solves_an_easy_episode() {
         // With ground-truth masks the agent reaches the target in most episodes; check a
         // few and that no episode spends more than the cap.
-        let cfg = EpisodeConfig {
-            max_interactions: 10,
-            tolerance: 15.0,
-            max_match_cost: 0.5,
-            min_changed: 0.3,
-            max_segments: 15,
-        };
+        let cfg = config(0.5, 0.3);
         let mut wins = 0;
         for i in 0..4 {
             let (mut world, target, displaced) = episode_worlds(11, i);
