@@ -12,9 +12,12 @@
 //! 3. keeps the segments that lie where the current and the target image differ (at least
 //!    `--min-changed` of a segment's pixels differ by more than [`CHANGE_THRESHOLD`] in some
 //!    channel): a segment on unchanged background, or on an object already in place, has
-//!    nothing to do; of each image's changed segments, the first `--max-segments` (the
-//!    segmenter's best) are kept, so the segments on the displaced objects are not crowded
-//!    out by better-scored ones elsewhere;
+//!    nothing to do; of each image's changed segments, in the segmenter's order, one that
+//!    overlaps an already kept one by an IoU above `--nms-iou` is dropped (a learned model
+//!    proposes many overlapping windows on one object, whose parts and duplicates would
+//!    otherwise be matched and moved as if they were objects), and the first
+//!    `--max-segments` of the rest are kept, so the segments on the displaced objects are
+//!    not crowded out by better-scored ones elsewhere;
 //! 4. matches current to target segments with an optimal assignment (Kuhn–Munkres, from the
 //!    `pathfinding` crate), pairs costlier than `--max-match-cost` left unmatched;
 //! 5. of the matched pairs whose centroids are more than `--tolerance` px apart, moves the
@@ -96,6 +99,11 @@ pub struct RearrangeArgs {
     /// the target image differ are matched and moved; 0 matches every segment.
     #[arg(long, default_value_t = 0.3, value_parser = commonfate_model::train_cli::parse_fraction)]
     pub min_changed: f64,
+    /// Of an image's segments on changed pixels, in the segmenter's order, one whose mask
+    /// IoU with an already kept one exceeds this (0..1) is dropped before --max-segments
+    /// are taken; 1 keeps overlapping segments.
+    #[arg(long, default_value_t = 0.3, value_parser = commonfate_model::train_cli::parse_fraction)]
+    pub nms_iou: f64,
 }
 
 /// A pixel differs between the current and the target image when some channel differs by
@@ -129,6 +137,8 @@ pub fn changed_share(mask: &Mask, changed: &[bool]) -> f64 {
 pub struct Segment {
     /// Full-image mask.
     pub mask: Mask,
+    /// The mask's bounds `[x0, y0, x1, y1]` (exclusive ends).
+    pub bounds: [u32; 4],
     /// Centroid `[x, y]`, pixels.
     pub centroid: [f64; 2],
     /// Major-axis angle (radians, y down).
@@ -143,6 +153,7 @@ impl Segment {
     /// Describes `mask` in `img`.
     pub fn describe(img: &RgbImage, mask: Mask, embedding: Option<Vec<f32>>) -> Option<Segment> {
         let centroid = mask.centroid()?;
+        let bounds = mask.bounds()?;
         let angle = mask.principal_angle().unwrap_or(0.0);
         let mut hist = vec![0f32; 64];
         let mut n = 0f32;
@@ -160,6 +171,7 @@ impl Segment {
         hist.iter_mut().for_each(|h| *h /= n);
         Some(Segment {
             mask,
+            bounds,
             centroid,
             angle,
             hist,
@@ -305,9 +317,41 @@ pub struct EpisodeConfig {
     /// Share of a segment's pixels that must differ between the current and the target
     /// image for it to be matched (0: every segment).
     pub min_changed: f64,
-    /// Of each image's segments that pass `min_changed`, the first this many (in the
-    /// segmenter's order) are matched.
+    /// Of each image's segments that pass `min_changed`, one whose IoU with an earlier kept
+    /// one exceeds this is dropped (1: none is).
+    pub nms_iou: f64,
+    /// Of each image's segments that pass `min_changed` and `nms_iou`, the first this many
+    /// (in the segmenter's order) are matched.
     pub max_segments: usize,
+}
+
+/// The indices of the segments to match, in `segs`' order: of those `live` accepts, each
+/// one whose mask IoU with an already kept one exceeds `nms_iou` is dropped (greedy
+/// suppression in the segmenter's score order), and at most `cap` are kept.
+pub fn select_segments(
+    segs: &[Segment],
+    live: impl Fn(&Segment) -> bool,
+    nms_iou: f64,
+    cap: usize,
+) -> Vec<usize> {
+    let mut kept: Vec<usize> = Vec::new();
+    for (i, s) in segs.iter().enumerate() {
+        if kept.len() >= cap {
+            break;
+        }
+        let overlaps = || kept.iter().any(|&k| overlap_exceeds(&segs[k], s, nms_iou));
+        if live(s) && (nms_iou >= 1.0 || !overlaps()) {
+            kept.push(i);
+        }
+    }
+    kept
+}
+
+/// Whether the mask IoU of `a` and `b` exceeds `t`; segments whose bounds are disjoint are
+/// not compared pixel by pixel.
+fn overlap_exceeds(a: &Segment, b: &Segment, t: f64) -> bool {
+    let (p, q) = (a.bounds, b.bounds);
+    p[0] < q[2] && q[0] < p[2] && p[1] < q[3] && q[1] < p[3] && a.mask.iou(&b.mask) > t
 }
 
 /// How one episode went.
@@ -353,14 +397,8 @@ pub fn run_episode(
         let live = |s: &Segment| {
             cfg.min_changed <= 0.0 || changed_share(&s.mask, &changed) >= cfg.min_changed
         };
-        let first_live = |segs: &[Segment]| -> Vec<usize> {
-            (0..segs.len())
-                .filter(|&i| live(&segs[i]))
-                .take(cfg.max_segments)
-                .collect()
-        };
-        let cur_idx = first_live(&current);
-        let goal_idx = first_live(&goals);
+        let cur_idx = select_segments(&current, live, cfg.nms_iou, cfg.max_segments);
+        let goal_idx = select_segments(&goals, live, cfg.nms_iou, cfg.max_segments);
         let cost: Vec<Vec<f64>> = cur_idx
             .iter()
             .map(|&c| {
@@ -516,6 +554,7 @@ pub fn run(args: RearrangeArgs) -> anyhow::Result<()> {
         tolerance: args.tolerance,
         max_match_cost: args.max_match_cost,
         min_changed: args.min_changed,
+        nms_iou: args.nms_iou,
         max_segments: args.max_segments as usize,
     };
     let bar = ProgressBar::new((args.episodes * args.methods.len()) as u64);
@@ -589,7 +628,7 @@ pub fn run(args: RearrangeArgs) -> anyhow::Result<()> {
 
 fn markdown(args: &RearrangeArgs, results: &[MethodResult]) -> String {
     let mut s = format!(
-        "Rearrangement, {} episodes (seed {}), success = every object within {} px, at most {} interactions, of {} candidates per image the first {} with at least {} of their pixels changed matched\n\n\
+        "Rearrangement, {} episodes (seed {}), success = every object within {} px, at most {} interactions, of {} candidates per image the first {} with at least {} of their pixels changed and no IoU above {} with a better-ranked one matched\n\n\
          | segmentation | success rate | mean interactions | failures (cap / not moved / misplaced) |\n|---|---|---|---|\n",
         args.episodes,
         args.seed,
@@ -597,7 +636,8 @@ fn markdown(args: &RearrangeArgs, results: &[MethodResult]) -> String {
         args.max_interactions,
         args.candidates,
         args.max_segments,
-        args.min_changed
+        args.min_changed,
+        args.nms_iou
     );
     for r in results {
         let count = |m: &str| {
@@ -623,14 +663,15 @@ fn markdown(args: &RearrangeArgs, results: &[MethodResult]) -> String {
 mod tests {
     use super::*;
 
-    /// The CLI's caps (10 interactions, 15 px, 15 segments) with the given matching
-    /// threshold and change filter.
+    /// The CLI's caps (10 interactions, 15 px, overlaps above IoU 0.3 suppressed, 15
+    /// segments) with the given matching threshold and change filter.
     fn config(max_match_cost: f64, min_changed: f64) -> EpisodeConfig {
         EpisodeConfig {
             max_interactions: 10,
             tolerance: 15.0,
             max_match_cost,
             min_changed,
+            nms_iou: 0.3,
             max_segments: 15,
         }
     }
@@ -653,6 +694,40 @@ mod tests {
         p.sort();
         assert_eq!(p, vec![(1, 0)]);
         assert!(match_segments(&[], 0.5).is_empty());
+    }
+
+    #[test]
+    fn overlapping_segments_are_suppressed_in_score_order_before_the_cap() {
+        let img = RgbImage::from_pixel(100, 100, image::Rgb([90, 120, 150]));
+        let square = |x0: u32, y0: u32, w: u32| {
+            let m = Mask::from_fn(100, 100, |x, y| {
+                (x0..x0 + w).contains(&x) && (y0..y0 + 20).contains(&y)
+            });
+            Segment::describe(&img, m, None).unwrap()
+        };
+        let segs = [
+            square(0, 0, 20),   // 0: the best-scored
+            square(2, 0, 20),   // 1: IoU 18/22 with 0
+            square(50, 0, 20),  // 2: disjoint from every other
+            square(15, 0, 20),  // 3: IoU 5/35 with 0, 7/33 with 1
+            square(60, 78, 20), // 4: not live
+            square(60, 80, 20), // 5: IoU 18/22 with 4, which was not kept
+            square(51, 0, 20),  // 6: IoU 19/21 with 2
+        ];
+        let live = |s: &Segment| s.bounds[1] != 78;
+        assert_eq!(select_segments(&segs, live, 0.3, 15), vec![0, 2, 3, 5]);
+        // 1 and 6 overlap a kept segment by more than 0.5 too; at 0.1, 3 goes as well.
+        assert_eq!(select_segments(&segs, live, 0.5, 15), vec![0, 2, 3, 5]);
+        assert_eq!(select_segments(&segs, live, 0.1, 15), vec![0, 2, 5]);
+        // Suppression off: every live segment, in order.
+        assert_eq!(
+            select_segments(&segs, live, 1.0, 15),
+            vec![0, 1, 2, 3, 5, 6]
+        );
+        // The cap counts kept segments only: a dropped one takes no place.
+        assert_eq!(select_segments(&segs, live, 0.3, 2), vec![0, 2]);
+        assert_eq!(select_segments(&segs, live, 1.0, 2), vec![0, 1]);
+        assert!(select_segments(&segs, |_| false, 0.3, 15).is_empty());
     }
 
     #[test]
