@@ -29,7 +29,9 @@
 //! until no matched pair is out of place or `--max-interactions` are spent. Success (from
 //! the sim's ground truth) = every object's centre within `--tolerance` px of its target
 //! centre in camera 0. Three segmenters: the learned model (a running server), an oracle
-//! with the ground-truth masks, and the bottom-up proposals (no learning).
+//! with the ground-truth masks, and the bottom-up proposals (no learning). Each episode also
+//! records how many of its picks left the gripper empty and when the goal was first reached
+//! (from the ground truth); both are for the report, the agent uses neither.
 
 use std::path::PathBuf;
 
@@ -104,6 +106,18 @@ pub struct RearrangeArgs {
     /// are taken; 1 keeps overlapping segments.
     #[arg(long, default_value_t = 0.3, value_parser = commonfate_model::train_cli::parse_fraction)]
     pub nms_iou: f64,
+    /// The learned segmenter's `windows` (`POST /segment`): top-scoring windows sent
+    /// through the mask head; the server's default (150) when not given.
+    #[arg(long)]
+    pub windows: Option<u32>,
+    /// The learned segmenter's `scales` (`POST /segment`), comma separated; the model's
+    /// when not given.
+    #[arg(long)]
+    pub scales: Option<String>,
+    /// The learned segmenter's `stability_weight` (`POST /segment`): how much a mask's
+    /// stability counts in its rank; the server's default (0) when not given.
+    #[arg(long)]
+    pub stability_weight: Option<f64>,
 }
 
 /// A pixel differs between the current and the target image when some channel differs by
@@ -365,6 +379,13 @@ pub struct Episode {
     pub interactions: u32,
     /// Every object within tolerance at the end (ground truth).
     pub success: bool,
+    /// The first interaction after which every object was within tolerance (ground truth,
+    /// not seen by the agent), if any. Below `interactions` on a success, moves were spent
+    /// after the goal was reached; on a failure, the goal was reached and then undone.
+    pub solved_at: Option<u32>,
+    /// Picks after which the gripper held nothing: the jaws closed on background, or the
+    /// grasp of an object failed.
+    pub empty_picks: u32,
     /// Failure mode: `interaction-cap` (stopped by the cap), `not-moved` (the agent stopped
     /// believing it was done while a displaced object was never moved), `misplaced` (it
     /// stopped with a moved object still out of place), or `None` on success.
@@ -385,6 +406,7 @@ pub fn run_episode(
     let initial = world.objects_arena();
     let initial_img = world.capture(0);
     let mut interactions = 0u32;
+    let (mut solved_at, mut empty_picks) = (None, 0u32);
     // Moves tried per target segment: a grasp that left the object where it was is retried
     // at another jaw angle (the sim's grasps fail when the jaws land on material or the
     // object is wider than the opening that way).
@@ -431,9 +453,13 @@ pub fn run_episode(
         let b = world.camera_to_arena(0, [from[0] + 8.0 * jaw.cos(), from[1] + 8.0 * jaw.sin()]);
         let arena_angle = (b[1] - a[1]).atan2(b[0] - a[0]);
         world.pick(a[0], a[1], arena_angle);
+        empty_picks += u32::from(world.holding().is_none());
         let p = world.camera_to_arena(0, to);
         world.place(p[0], p[1]);
         interactions += 1;
+        if solved_at.is_none() && in_place(world, target, cfg.tolerance).0 {
+            solved_at = Some(interactions);
+        }
     };
     let final_img = world.capture(0);
     let (success, misplaced) = in_place(world, target, cfg.tolerance);
@@ -456,6 +482,8 @@ pub fn run_episode(
             displaced: 0,
             interactions,
             success,
+            solved_at,
+            empty_picks,
             failure,
         },
         [initial_img, final_img, target_img],
@@ -523,6 +551,8 @@ pub struct MethodResult {
     pub success_rate: f64,
     /// Mean interactions per episode.
     pub mean_interactions: f64,
+    /// Share of all picks after which the gripper held nothing.
+    pub empty_pick_share: f64,
 }
 
 fn strip(images: &[RgbImage; 3]) -> RgbImage {
@@ -548,6 +578,18 @@ pub fn run(args: RearrangeArgs) -> anyhow::Result<()> {
     if args.methods.iter().any(|m| m == "learned") && args.server.is_none() {
         anyhow::bail!("the learned method needs --server URL (a server with an active model)");
     }
+    // The learned segmenter's query, checked before anything is written or segmented.
+    let query = SegmentQuery {
+        max: args.candidates,
+        embed: true,
+        windows: args.windows,
+        scales: args.scales.clone(),
+        stability_weight: args.stability_weight,
+        ..SegmentQuery::default()
+    };
+    query
+        .validate()
+        .map_err(|e| anyhow::anyhow!("the learned segmenter's query: {e}"))?;
     crate::demo::prepare_out(&args.out, args.force)?;
     let cfg = EpisodeConfig {
         max_interactions: args.max_interactions,
@@ -568,11 +610,7 @@ pub fn run(args: RearrangeArgs) -> anyhow::Result<()> {
             "learned" => {
                 let mut cc =
                     ClientConfig::new(args.server.clone().unwrap_or_default(), args.token.clone());
-                cc.segment = SegmentQuery {
-                    max: args.candidates,
-                    embed: true,
-                    ..SegmentQuery::default()
-                };
+                cc.segment = query.clone();
                 let client = Client::new(cc);
                 Box::new(Learned(client))
             }
@@ -612,6 +650,15 @@ pub fn run(args: RearrangeArgs) -> anyhow::Result<()> {
                 .map(|e| f64::from(e.interactions))
                 .sum::<f64>()
                 / n,
+            empty_pick_share: {
+                let picks: u32 = episodes.iter().map(|e| e.interactions).sum();
+                let empty: u32 = episodes.iter().map(|e| e.empty_picks).sum();
+                if picks == 0 {
+                    0.0
+                } else {
+                    f64::from(empty) / f64::from(picks)
+                }
+            },
             episodes,
         });
     }
@@ -629,7 +676,7 @@ pub fn run(args: RearrangeArgs) -> anyhow::Result<()> {
 fn markdown(args: &RearrangeArgs, results: &[MethodResult]) -> String {
     let mut s = format!(
         "Rearrangement, {} episodes (seed {}), success = every object within {} px, at most {} interactions, of {} candidates per image the first {} with at least {} of their pixels changed and no IoU above {} with a better-ranked one matched\n\n\
-         | segmentation | success rate | mean interactions | failures (cap / not moved / misplaced) |\n|---|---|---|---|\n",
+         | segmentation | success rate | mean interactions | empty picks | failures (cap / not moved / misplaced) |\n|---|---|---|---|---|\n",
         args.episodes,
         args.seed,
         args.tolerance,
@@ -647,10 +694,11 @@ fn markdown(args: &RearrangeArgs, results: &[MethodResult]) -> String {
                 .count()
         };
         s += &format!(
-            "| {} | {:.0}% | {:.1} | {} / {} / {} |\n",
+            "| {} | {:.0}% | {:.1} | {:.0}% | {} / {} / {} |\n",
             r.method,
             100.0 * r.success_rate,
             r.mean_interactions,
+            100.0 * r.empty_pick_share,
             count("interaction-cap"),
             count("not-moved"),
             count("misplaced")
@@ -770,13 +818,25 @@ mod tests {
 
     #[test]
     fn episodes_stop_at_the_interaction_cap() {
-        let (mut world, target, _) = episode_worlds(5, 1);
+        let (mut world, target, _) = episode_worlds(7, 1);
+        // No object lies within the jaws' reach of the square (they open 84 arena px, about
+        // as many camera-0 px): every pick closes on nothing.
+        let img = world.capture(0);
+        let reach = Mask::from_fn(img.width(), img.height(), |x, y| x < 150 && y < 150);
+        assert!(
+            world
+                .ground_truth(0)
+                .iter()
+                .all(|(_, m)| m.intersection(&reach) == 0)
+        );
         // The stuck square lies on unchanged background: match it anyway.
         let cfg = config(1.0, 0.0);
         let mut seg = Stuck { calls: 0 };
         let (ep, images) = run_episode(&mut seg, &mut world, &target, &cfg).unwrap();
         assert_eq!(ep.interactions, 10);
         assert_eq!(world.interactions(), 10);
+        assert_eq!(ep.empty_picks, 10);
+        assert_eq!(ep.solved_at, None);
         // The target, then one look before each of the 10 moves and the one that hit the cap.
         assert_eq!(seg.calls, 12);
         assert!(!ep.success);
@@ -885,6 +945,15 @@ mod tests {
             let (ep, _) = run_episode(&mut Oracle, &mut world, &target, &cfg).unwrap();
             assert!(ep.interactions <= 10);
             assert!(ep.interactions as usize >= usize::from(ep.success) * displaced.min(1));
+            assert!(ep.empty_picks <= ep.interactions);
+            if ep.success {
+                // Reached at some move, by a grasp that held.
+                assert!(
+                    ep.solved_at
+                        .is_some_and(|k| (1..=ep.interactions).contains(&k))
+                );
+                assert!(ep.empty_picks < ep.interactions);
+            }
             wins += usize::from(ep.success);
         }
         assert!(wins >= 2, "the oracle solved {wins}/4");
