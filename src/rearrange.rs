@@ -829,7 +829,7 @@ mod tests {
                 .iter()
                 .all(|(_, m)| m.intersection(&reach) == 0)
         );
-        // The stuck square lies on unchanged background: match it anyway.
+        // With the change filter off the square is matched wherever it lies.
         let cfg = config(1.0, 0.0);
         let mut seg = Stuck { calls: 0 };
         let (ep, images) = run_episode(&mut seg, &mut world, &target, &cfg).unwrap();
