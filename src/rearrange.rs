@@ -32,13 +32,22 @@
 //! with the ground-truth masks, and the bottom-up proposals (no learning). Each episode also
 //! records how many of its picks left the gripper empty and when the goal was first reached
 //! (from the ground truth); both are for the report, the agent uses neither.
+//!
+//! `--ground-truth` replaces chosen stages of the agent with the sim's truth, to measure
+//! which stage limits a segmenter: `grasp` (pick at the centroid of the true mask of the
+//! object under the chosen segment, across its true major axis), `place` (place at the
+//! true target centre of the object under the target segment) and `match` (pair current
+//! and target segments by the object under each, and move a pair only while that object is
+//! out of place). "The object under a segment" is the one whose true mask has the highest
+//! IoU with it, at least [`GT_MIN_IOU`]. The segments themselves still come from the
+//! segmenter: what no segment covers is still never moved.
 
 use std::path::PathBuf;
 
 use std::f64::consts::{FRAC_PI_2, FRAC_PI_4};
 
 use anyhow::Context;
-use clap::Args;
+use clap::{Args, ValueEnum};
 use commonfate_model::bottom_up::{self, BottomUpOptions};
 use commonfate_proto::mask::Mask;
 use commonfate_proto::wire::SegmentQuery;
@@ -118,7 +127,28 @@ pub struct RearrangeArgs {
     /// stability counts in its rank; the server's default (0) when not given.
     #[arg(long)]
     pub stability_weight: Option<f64>,
+    /// Stages taken from the sim's ground truth instead of the segments, comma separated
+    /// (grasp, place, match): an ablation showing which stage limits a segmenter. Not
+    /// something a robot can do; the report names the stages used.
+    #[arg(long, value_enum, value_delimiter = ',')]
+    pub ground_truth: Vec<Stage>,
 }
+
+/// A stage of the agent that `--ground-truth` can take from the sim's truth.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Stage {
+    /// Grasp the true mask's centroid across its true major axis.
+    Grasp,
+    /// Place at the object's true target centre.
+    Place,
+    /// Pair segments by the object under them; move only objects out of place.
+    Match,
+}
+
+/// Smallest IoU between a segment and a true mask for `--ground-truth` to take that object
+/// as the one under the segment.
+pub const GT_MIN_IOU: f64 = 0.1;
 
 /// A pixel differs between the current and the target image when some channel differs by
 /// more than this (0..255; the sim's sensor noise has σ 2.5 per image).
@@ -337,6 +367,46 @@ pub struct EpisodeConfig {
     /// Of each image's segments that pass `min_changed` and `nms_iou`, the first this many
     /// (in the segmenter's order) are matched.
     pub max_segments: usize,
+    /// Stages taken from the ground truth (see [`Stage`]).
+    pub ground_truth: GroundTruth,
+}
+
+/// Which stages `run_episode` takes from the ground truth.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct GroundTruth {
+    /// See [`Stage::Grasp`].
+    pub grasp: bool,
+    /// See [`Stage::Place`].
+    pub place: bool,
+    /// See [`Stage::Match`].
+    pub matching: bool,
+}
+
+impl GroundTruth {
+    /// The flags of `stages`.
+    pub fn of(stages: &[Stage]) -> GroundTruth {
+        GroundTruth {
+            grasp: stages.contains(&Stage::Grasp),
+            place: stages.contains(&Stage::Place),
+            matching: stages.contains(&Stage::Match),
+        }
+    }
+
+    /// Whether any stage is taken from the ground truth.
+    pub fn any(&self) -> bool {
+        self.grasp || self.place || self.matching
+    }
+}
+
+/// The object under `mask` among `truth` (id and true mask): the highest IoU, if at least
+/// [`GT_MIN_IOU`].
+fn object_under<'a>(truth: &'a [(u32, Mask)], mask: &Mask) -> Option<&'a (u32, Mask)> {
+    truth
+        .iter()
+        .map(|t| (t.1.iou(mask), t))
+        .filter(|(iou, _)| *iou >= GT_MIN_IOU)
+        .max_by(|a, b| a.0.total_cmp(&b.0))
+        .map(|(_, t)| t)
 }
 
 /// The indices of the segments to match, in `segs`' order: of those `live` accepts, each
@@ -403,6 +473,13 @@ pub fn run_episode(
     let mut target_cam = clone_world(target);
     let target_img = target_cam.capture(0);
     let goals = seg.segment(&target_img, target)?;
+    let gt = cfg.ground_truth;
+    // The true masks of the target, for the ablations only.
+    let target_truth = if gt.any() {
+        target.ground_truth(0)
+    } else {
+        Vec::new()
+    };
     let initial = world.objects_arena();
     let initial_img = world.capture(0);
     let mut interactions = 0u32;
@@ -421,19 +498,52 @@ pub fn run_episode(
         };
         let cur_idx = select_segments(&current, live, cfg.nms_iou, cfg.max_segments);
         let goal_idx = select_segments(&goals, live, cfg.nms_iou, cfg.max_segments);
+        let truth = if gt.any() {
+            world.ground_truth(0)
+        } else {
+            Vec::new()
+        };
+        // With `match` from the ground truth: the objects under the segments, and the ones
+        // out of place.
+        let (cur_obj, goal_obj, misplaced) = if gt.matching {
+            let under = |t: &[(u32, Mask)], s: &Segment| object_under(t, &s.mask).map(|o| o.0);
+            (
+                current.iter().map(|s| under(&truth, s)).collect(),
+                goals.iter().map(|s| under(&target_truth, s)).collect(),
+                in_place(world, target, cfg.tolerance).1,
+            )
+        } else {
+            (Vec::new(), Vec::new(), Vec::new())
+        };
         let cost: Vec<Vec<f64>> = cur_idx
             .iter()
             .map(|&c| {
                 goal_idx
                     .iter()
-                    .map(|&g| current[c].cost(&goals[g]))
+                    .map(|&g| {
+                        if gt.matching {
+                            let same = cur_obj[c].is_some() && cur_obj[c] == goal_obj[g];
+                            if same { 0.0 } else { 1.0 }
+                        } else {
+                            current[c].cost(&goals[g])
+                        }
+                    })
                     .collect()
             })
             .collect();
-        let mut todo: Vec<(usize, usize)> = match_segments(&cost, cfg.max_match_cost)
+        // Costs from the ground truth are 0 (the same object) or 1: any threshold between
+        // keeps exactly the pairs of one object.
+        let max_cost = if gt.matching { 0.5 } else { cfg.max_match_cost };
+        let mut todo: Vec<(usize, usize)> = match_segments(&cost, max_cost)
             .into_iter()
             .map(|(c, g)| (cur_idx[c], goal_idx[g]))
-            .filter(|&(c, g)| dist(current[c].centroid, goals[g].centroid) > cfg.tolerance)
+            .filter(|&(c, g)| {
+                if gt.matching {
+                    cur_obj[c].is_some_and(|id| misplaced.contains(&id))
+                } else {
+                    dist(current[c].centroid, goals[g].centroid) > cfg.tolerance
+                }
+            })
             .collect();
         // Best-matched first among the least-tried (the sort is stable).
         todo.sort_by_key(|&(_, g)| attempts[g]);
@@ -443,12 +553,29 @@ pub fn run_episode(
         if interactions >= cfg.max_interactions {
             break true;
         }
-        let from = grasp_point(&current[c]);
-        let to = goals[g].centroid;
+        // The grasp: the segment's centroid and axis, or the true mask's under it.
+        let true_grasp = gt
+            .grasp
+            .then(|| object_under(&truth, &current[c].mask))
+            .flatten()
+            .and_then(|(_, m)| {
+                let centroid = m.centroid()?;
+                Some((grasp_point(m, centroid), m.principal_angle().unwrap_or(0.0)))
+            });
+        let (from, axis) = true_grasp.unwrap_or_else(|| {
+            let s = &current[c];
+            (grasp_point(&s.mask, s.centroid), s.angle)
+        });
+        let to = gt
+            .place
+            .then(|| object_under(&target_truth, &goals[g].mask))
+            .flatten()
+            .and_then(|(_, m)| m.centroid())
+            .unwrap_or(goals[g].centroid);
         const OFFSETS: [f64; 4] = [0.0, FRAC_PI_4, -FRAC_PI_4, FRAC_PI_2];
         let offset = OFFSETS[attempts[g] as usize % OFFSETS.len()];
         attempts[g] += 1;
-        let jaw = fold_half_turn(current[c].angle + FRAC_PI_2 + offset);
+        let jaw = fold_half_turn(axis + FRAC_PI_2 + offset);
         let a = world.camera_to_arena(0, from);
         let b = world.camera_to_arena(0, [from[0] + 8.0 * jaw.cos(), from[1] + 8.0 * jaw.sin()]);
         let arena_angle = (b[1] - a[1]).atan2(b[0] - a[0]);
@@ -490,18 +617,15 @@ pub fn run_episode(
     ))
 }
 
-/// Where to grasp a segment: its centroid, or the mask pixel nearest to it when the
-/// centroid falls outside the mask (a crescent, an L).
-fn grasp_point(s: &Segment) -> [f64; 2] {
-    let [cx, cy] = s.centroid;
-    let w = s.mask.width();
-    if s.mask
-        .get((cx as u32).min(w - 1), (cy as u32).min(s.mask.height() - 1))
-    {
-        return s.centroid;
+/// Where to grasp a mask whose centroid is `centroid`: there, or the mask pixel nearest to
+/// it when the centroid falls outside the mask (a crescent, an L).
+fn grasp_point(mask: &Mask, centroid: [f64; 2]) -> [f64; 2] {
+    let [cx, cy] = centroid;
+    let w = mask.width();
+    if mask.get((cx as u32).min(w - 1), (cy as u32).min(mask.height() - 1)) {
+        return centroid;
     }
-    s.mask
-        .data()
+    mask.data()
         .iter()
         .enumerate()
         .filter(|(_, v)| **v != 0)
@@ -509,8 +633,8 @@ fn grasp_point(s: &Segment) -> [f64; 2] {
             let (x, y) = ((i as u32 % w) as f64 + 0.5, (i as u32 / w) as f64 + 0.5);
             [x, y]
         })
-        .min_by(|a, b| dist(*a, s.centroid).total_cmp(&dist(*b, s.centroid)))
-        .unwrap_or(s.centroid)
+        .min_by(|a, b| dist(*a, centroid).total_cmp(&dist(*b, centroid)))
+        .unwrap_or(centroid)
 }
 
 fn dist(a: [f64; 2], b: [f64; 2]) -> f64 {
@@ -553,6 +677,8 @@ pub struct MethodResult {
     pub mean_interactions: f64,
     /// Share of all picks after which the gripper held nothing.
     pub empty_pick_share: f64,
+    /// Stages taken from the ground truth (`--ground-truth`); empty for the agent itself.
+    pub ground_truth: Vec<Stage>,
 }
 
 fn strip(images: &[RgbImage; 3]) -> RgbImage {
@@ -598,6 +724,7 @@ pub fn run(args: RearrangeArgs) -> anyhow::Result<()> {
         min_changed: args.min_changed,
         nms_iou: args.nms_iou,
         max_segments: args.max_segments as usize,
+        ground_truth: GroundTruth::of(&args.ground_truth),
     };
     let bar = ProgressBar::new((args.episodes * args.methods.len()) as u64);
     bar.set_style(
@@ -660,6 +787,7 @@ pub fn run(args: RearrangeArgs) -> anyhow::Result<()> {
                 }
             },
             episodes,
+            ground_truth: args.ground_truth.clone(),
         });
     }
     bar.finish_and_clear();
@@ -674,8 +802,21 @@ pub fn run(args: RearrangeArgs) -> anyhow::Result<()> {
 }
 
 fn markdown(args: &RearrangeArgs, results: &[MethodResult]) -> String {
+    let ablation = if args.ground_truth.is_empty() {
+        String::new()
+    } else {
+        let stages: Vec<String> = args
+            .ground_truth
+            .iter()
+            .filter_map(|st| Some(st.to_possible_value()?.get_name().to_string()))
+            .collect();
+        format!(
+            "; ablation: {} from the sim's ground truth",
+            stages.join(", ")
+        )
+    };
     let mut s = format!(
-        "Rearrangement, {} episodes (seed {}), success = every object within {} px, at most {} interactions, of {} candidates per image the first {} with at least {} of their pixels changed and no IoU above {} with a better-ranked one matched\n\n\
+        "Rearrangement, {} episodes (seed {}), success = every object within {} px, at most {} interactions, of {} candidates per image the first {} with at least {} of their pixels changed and no IoU above {} with a better-ranked one matched{}\n\n\
          | segmentation | success rate | mean interactions | empty picks | failures (cap / not moved / misplaced) |\n|---|---|---|---|---|\n",
         args.episodes,
         args.seed,
@@ -684,7 +825,8 @@ fn markdown(args: &RearrangeArgs, results: &[MethodResult]) -> String {
         args.candidates,
         args.max_segments,
         args.min_changed,
-        args.nms_iou
+        args.nms_iou,
+        ablation
     );
     for r in results {
         let count = |m: &str| {
@@ -721,6 +863,7 @@ mod tests {
             min_changed,
             nms_iou: 0.3,
             max_segments: 15,
+            ground_truth: GroundTruth::default(),
         }
     }
 
@@ -957,5 +1100,68 @@ mod tests {
             wins += usize::from(ep.success);
         }
         assert!(wins >= 2, "the oracle solved {wins}/4");
+    }
+
+    /// The left half (pixels left of the centroid) of every true mask: segments whose
+    /// centroids, axes and areas are all off, as a weak segmenter's partial masks are.
+    struct HalfOracle;
+
+    impl Segmenter for HalfOracle {
+        fn segment(&mut self, img: &RgbImage, world: &World) -> anyhow::Result<Vec<Segment>> {
+            Ok(world
+                .ground_truth(0)
+                .into_iter()
+                .filter(|(_, m)| m.area() >= 100)
+                .filter_map(|(_, m)| {
+                    let cx = m.centroid()?[0];
+                    let half = Mask::from_fn(m.width(), m.height(), |x, y| {
+                        m.get(x, y) && f64::from(x) + 0.5 < cx
+                    });
+                    Segment::describe(img, half, None)
+                })
+                .collect())
+        }
+    }
+
+    #[test]
+    fn the_object_under_a_segment_is_the_best_overlap_above_the_floor() {
+        let square =
+            |x0: u32, w: u32| Mask::from_fn(100, 40, |x, y| (x0..x0 + w).contains(&x) && y < 20);
+        let truth = vec![(7, square(0, 20)), (9, square(30, 20))];
+        // IoU 0.5 with object 9, 0 with object 7.
+        assert_eq!(object_under(&truth, &square(40, 10)).map(|o| o.0), Some(9));
+        // Overlaps both, object 7 more (IoU 15/25 against 5/40).
+        assert_eq!(object_under(&truth, &square(5, 30)).map(|o| o.0), Some(7));
+        // IoU 2/40 = 0.05 with object 9, below GT_MIN_IOU: nothing is under it.
+        assert_eq!(object_under(&truth, &square(48, 20)).map(|o| o.0), None);
+        assert_eq!(object_under(&truth, &square(70, 20)).map(|o| o.0), None);
+    }
+
+    #[test]
+    fn ground_truth_stages_make_partial_masks_act_like_true_ones() {
+        // Half masks put the grasp and the place point a quarter of an object's width off,
+        // and their areas and colours differ from the whole objects' less than their
+        // positions do. With every stage from the ground truth they do what the oracle does.
+        let mut all = config(0.5, 0.3);
+        all.ground_truth = GroundTruth::of(&[Stage::Grasp, Stage::Place, Stage::Match]);
+        let plain = config(0.5, 0.3);
+        let (mut with, mut without) = (0, 0);
+        for i in 0..4 {
+            let (mut world, target, _) = episode_worlds(11, i);
+            let (ep, _) = run_episode(&mut HalfOracle, &mut world, &target, &all).unwrap();
+            assert!(ep.interactions <= 10);
+            with += usize::from(ep.success);
+            let (mut world, target, _) = episode_worlds(11, i);
+            let (ep, _) = run_episode(&mut HalfOracle, &mut world, &target, &plain).unwrap();
+            without += usize::from(ep.success);
+        }
+        assert!(
+            with >= 2,
+            "with the ground truth the half masks solved {with}/4"
+        );
+        assert!(
+            with > without,
+            "{with}/4 with the ground truth, {without}/4 without"
+        );
     }
 }
