@@ -1130,9 +1130,9 @@ mod tests {
         let truth = vec![(7, square(0, 20)), (9, square(30, 20))];
         // IoU 0.5 with object 9, 0 with object 7.
         assert_eq!(object_under(&truth, &square(40, 10)).map(|o| o.0), Some(9));
-        // Overlaps both, object 7 more (IoU 15/25 against 5/40).
+        // Overlaps both, object 7 more (IoU 15/35 against 5/45).
         assert_eq!(object_under(&truth, &square(5, 30)).map(|o| o.0), Some(7));
-        // IoU 2/40 = 0.05 with object 9, below GT_MIN_IOU: nothing is under it.
+        // IoU 2/38 ≈ 0.05 with object 9, below GT_MIN_IOU: nothing is under it.
         assert_eq!(object_under(&truth, &square(48, 20)).map(|o| o.0), None);
         assert_eq!(object_under(&truth, &square(70, 20)).map(|o| o.0), None);
     }
