@@ -391,11 +391,6 @@ impl GroundTruth {
             matching: stages.contains(&Stage::Match),
         }
     }
-
-    /// Whether any stage is taken from the ground truth.
-    pub fn any(&self) -> bool {
-        self.grasp || self.place || self.matching
-    }
 }
 
 /// The object under `mask` among `truth` (id and true mask): the highest IoU, if at least
@@ -474,8 +469,8 @@ pub fn run_episode(
     let target_img = target_cam.capture(0);
     let goals = seg.segment(&target_img, target)?;
     let gt = cfg.ground_truth;
-    // The true masks of the target, for the ablations only.
-    let target_truth = if gt.any() {
+    // The true masks of the target, for the ablations that use them only.
+    let target_truth = if gt.place || gt.matching {
         target.ground_truth(0)
     } else {
         Vec::new()
@@ -498,7 +493,7 @@ pub fn run_episode(
         };
         let cur_idx = select_segments(&current, live, cfg.nms_iou, cfg.max_segments);
         let goal_idx = select_segments(&goals, live, cfg.nms_iou, cfg.max_segments);
-        let truth = if gt.any() {
+        let truth = if gt.grasp || gt.matching {
             world.ground_truth(0)
         } else {
             Vec::new()
@@ -1102,23 +1097,26 @@ mod tests {
         assert!(wins >= 2, "the oracle solved {wins}/4");
     }
 
-    /// The left half (pixels left of the centroid) of every true mask: segments whose
+    /// The left half (pixels left of the centroid) of every mask of the oracle: segments whose
     /// centroids, axes and areas are all off, as a weak segmenter's partial masks are.
     struct HalfOracle;
 
     impl Segmenter for HalfOracle {
         fn segment(&mut self, img: &RgbImage, world: &World) -> anyhow::Result<Vec<Segment>> {
-            Ok(world
-                .ground_truth(0)
+            Ok(Oracle
+                .segment(img, world)?
                 .into_iter()
-                .filter(|(_, m)| m.area() >= 100)
-                .filter_map(|(_, m)| {
-                    let cx = m.centroid()?[0];
-                    let half = Mask::from_fn(m.width(), m.height(), |x, y| {
-                        m.get(x, y) && f64::from(x) + 0.5 < cx
-                    });
-                    Segment::describe(img, half, None)
-                })
+                .filter_map(
+                    |Segment {
+                         mask: m, centroid, ..
+                     }| {
+                        let cx = centroid[0];
+                        let half = Mask::from_fn(m.width(), m.height(), |x, y| {
+                            m.get(x, y) && f64::from(x) + 0.5 < cx
+                        });
+                        Segment::describe(img, half, None)
+                    },
+                )
                 .collect())
         }
     }
