@@ -7,6 +7,7 @@
 
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
+use std::sync::atomic::Ordering;
 use std::time::{Duration, Instant};
 
 use anyhow::Context;
@@ -413,7 +414,9 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
         .context("starting the async runtime")?;
     let server = serve(&rt, &args, &model0)?;
     let robots = Robots::start(&args, &server.url)?;
-    let (versions, evaluated) = rounds(&rt, &args, &ui, &server, &robots, &evaluator, started)?;
+    let (versions, evaluated) = rounds(
+        &rt, &args, &ui, &server, &robots, &evaluator, &bottom_up, started,
+    )?;
     let report = finish(&rt, &args, server, robots, versions, bottom_up, started)?;
     crate::progress::say(&ui.status, "writing the report");
     report::write(
@@ -656,9 +659,12 @@ impl Robots {
 type EvaluatedVersions = Vec<(String, Evaluated)>;
 
 /// Stage 5: the rounds. Each round is `--update-interval` interactions when `--pause` is
-/// given (the robots wait while the server retrains on them: the paper's Algorithm 1), else
-/// one round of all of them while the server retrains beside the robots. Every new model
-/// version is evaluated on the test and validation sets as it appears.
+/// given (the robots wait while the server retrains on them and the new version is
+/// evaluated: the paper's Algorithm 1), else one round of all of them while the server
+/// retrains beside the robots. A thread of its own evaluates every new model version on the
+/// test and validation sets as it appears, beside the robots and the training, and prints
+/// its scores beside bottom-up's; after the last retraining it evaluates what is left.
+#[allow(clippy::too_many_arguments)]
 fn rounds(
     rt: &tokio::runtime::Runtime,
     args: &DemoArgs,
@@ -666,31 +672,121 @@ fn rounds(
     server: &InProcessServer,
     robots: &Robots,
     evaluator: &Evaluator,
+    bottom_up: &BottomUpScore,
     started: Instant,
 ) -> anyhow::Result<(Vec<VersionPoint>, EvaluatedVersions)> {
-    let round = if !args.pause || args.update_interval == 0 {
-        args.interactions
-    } else {
-        args.update_interval
-    };
-    let bar = ui.multi.add(ProgressBar::new(args.interactions));
-    bar.set_style(style(
-        "interactions {bar:30} {pos}/{len} [{elapsed_precise}] {msg}",
-    )?);
-    let mut points: Vec<VersionPoint> = Vec::new();
-    let mut evaluated: EvaluatedVersions = Vec::new();
+    let evals = Evaluations::default();
+    let store = &server.state.store;
+    std::thread::scope(|s| -> anyhow::Result<()> {
+        let evaluating = s.spawn(|| {
+            evaluate_as_they_appear(rt, server, evaluator, ui, bottom_up, started, &evals)
+        });
+        // Whatever ends the rounds (an error, a panic), the evaluating thread stops too.
+        let _stop = StopEvaluating(&evals.phase);
+        let stopped = || evaluating.is_finished();
+        let driven = drive_robots(rt, args, ui, server, robots, &evals, &stopped);
+        if driven.is_ok() {
+            evals.phase.store(FINISH, Ordering::SeqCst);
+        } else {
+            evals.phase.store(ABORT, Ordering::SeqCst);
+        }
+        let evaluated = evaluating
+            .join()
+            .map_err(|_| anyhow::anyhow!("the thread evaluating the model versions panicked"))?;
+        // The evaluation's own error first: the rounds stop because of it.
+        evaluated.context("evaluating a model version")?;
+        driven
+    })?;
+    // Every version the store holds was evaluated (the evaluating thread's last pass came
+    // after the last retraining).
+    let listed = rt.block_on(store.list_model_versions())?.len();
+    let (points, evaluated) = evals.done.into_inner().unwrap_or_else(|e| e.into_inner());
+    anyhow::ensure!(
+        points.len() == listed,
+        "{} of the {listed} model versions were evaluated",
+        points.len()
+    );
+    Ok((points, evaluated))
+}
+
+/// [`Evaluations::phase`]: evaluate versions as they appear.
+const RUN: u8 = 0;
+/// [`Evaluations::phase`]: the rounds are over; evaluate what is left, then stop.
+const FINISH: u8 = 1;
+/// [`Evaluations::phase`]: stop at once (the rounds failed).
+const ABORT: u8 = 2;
+
+/// The model versions evaluated so far, shared by the thread that evaluates them and the
+/// rounds that report the latest.
+#[derive(Default)]
+struct Evaluations {
+    done: std::sync::Mutex<(Vec<VersionPoint>, EvaluatedVersions)>,
+    phase: std::sync::atomic::AtomicU8,
+}
+
+impl Evaluations {
+    fn points(&self) -> std::sync::MutexGuard<'_, (Vec<VersionPoint>, EvaluatedVersions)> {
+        self.done.lock().unwrap_or_else(|e| e.into_inner())
+    }
+
+    /// The last evaluated version's test scores, for the progress lines.
+    fn latest(&self) -> String {
+        self.points()
+            .0
+            .last()
+            .map(|p| {
+                format!(
+                    "{} test AP@0.5 {:.3} AP@0.3 {:.3}",
+                    p.version, p.test.ap50, p.test.ap30
+                )
+            })
+            .unwrap_or_else(|| "-".into())
+    }
+}
+
+/// Sets [`ABORT`] when dropped unless the rounds already set [`FINISH`].
+struct StopEvaluating<'a>(&'a std::sync::atomic::AtomicU8);
+
+impl Drop for StopEvaluating<'_> {
+    fn drop(&mut self) {
+        let _ = self
+            .0
+            .compare_exchange(RUN, ABORT, Ordering::SeqCst, Ordering::SeqCst);
+    }
+}
+
+/// The evaluating thread: every version the store lists and `evals` lacks, oldest first,
+/// until [`FINISH`] (after one last pass) or [`ABORT`].
+fn evaluate_as_they_appear(
+    rt: &tokio::runtime::Runtime,
+    server: &InProcessServer,
+    evaluator: &Evaluator,
+    ui: &Ui,
+    bottom_up: &BottomUpScore,
+    started: Instant,
+    evals: &Evaluations,
+) -> anyhow::Result<()> {
     let (registry, store) = (&server.state.registry, &server.state.store);
-    let mut target = 0u64;
+    // On the CPU time the robots and the training leave: evaluating beside them at the same
+    // priority slowed the retrainings (the flex backend's shards wait for each other when
+    // one is preempted). When nothing else runs it gets both cores, as before.
+    to_idle_priority();
     loop {
-        // Evaluate what is new first (the pretrained model before the first round).
-        let versions = rt.block_on(store.list_model_versions())?;
-        let mut fresh: Vec<_> = versions
-            .iter()
-            .filter(|v| !points.iter().any(|p| p.version == v.version))
-            .cloned()
+        // Read before listing: a FINISH seen here comes after the last version registered.
+        let last_pass = evals.phase.load(Ordering::SeqCst) != RUN;
+        let listed = on_workers(rt, {
+            let store = store.clone();
+            async move { store.list_model_versions().await }
+        })??;
+        let mut fresh: Vec<_> = listed
+            .into_iter()
+            .filter(|v| !evals.points().0.iter().any(|p| p.version == v.version))
             .collect();
         fresh.sort_by_key(|v| v.id);
         for v in fresh {
+            if evals.phase.load(Ordering::SeqCst) == ABORT {
+                return Ok(());
+            }
             crate::progress::say(
                 &ui.status,
                 format!("evaluating {} on the val and test splits", v.version),
@@ -700,36 +796,117 @@ fn rounds(
                 commonfate_server::store::ModelSource::Cli => 0,
                 _ => v.interactions_seen.unwrap_or(0) as u64,
             };
-            rt.block_on(
-                store.merge_model_metrics(
-                    v.id,
-                    &serde_json::json!({"test": ev.test, "val": ev.val}),
+            let scores = serde_json::json!({"test": ev.test, "val": ev.val});
+            on_workers(rt, {
+                let store = store.clone();
+                async move { store.merge_model_metrics(v.id, &scores).await }
+            })??;
+            crate::progress::println(
+                &ui.status,
+                format!(
+                    "{} ({seen} interactions): test AP@0.3 {:.3} AP@0.5 {:.3}, first {RANKED_FIRST} proposals find {:.0} % of the objects; bottom-up {:.3} / {:.3}, {:.0} %",
+                    v.version,
+                    ev.test.ap30,
+                    ev.test.ap50,
+                    100.0 * ev.test.first_recall,
+                    bottom_up.test.ap30,
+                    bottom_up.test.ap50,
+                    100.0 * bottom_up.test.first_recall
                 ),
-            )?;
-            points.push(VersionPoint {
+            );
+            let point = VersionPoint {
                 version: v.version.clone(),
                 interactions: seen,
                 at_s: started.elapsed().as_secs_f64(),
                 test: ev.test.clone(),
                 val: ev.val.clone(),
-            });
-            evaluated.push((v.version.clone(), ev));
+            };
+            let mut done = evals.points();
+            done.0.push(point);
+            done.1.push((v.version.clone(), ev));
         }
-        let latest = points
-            .last()
-            .map(|p| {
-                format!(
-                    "{} test AP@0.5 {:.3} AP@0.3 {:.3}",
-                    p.version, p.test.ap50, p.test.ap30
-                )
-            })
-            .unwrap_or_else(|| "-".into());
-        if target >= args.interactions {
-            break;
+        if last_pass {
+            return Ok(());
+        }
+        std::thread::sleep(Duration::from_millis(300));
+    }
+}
+
+/// Runs `call` (a store call) on the runtime's worker threads and waits for it: the idle
+/// thread that waits never holds one of the pool's database connections, which the robots'
+/// uploads and the scheduler need while it waits for the CPU.
+fn on_workers<T: Send + 'static>(
+    rt: &tokio::runtime::Runtime,
+    call: impl std::future::Future<Output = T> + Send + 'static,
+) -> anyhow::Result<T> {
+    rt.block_on(rt.spawn(call))
+        .context("a store call of the evaluation")
+}
+
+/// Puts the calling thread, and the threads it starts from then on (they inherit its
+/// policy), at idle priority: `SCHED_IDLE` on Linux, which runs only when no other thread
+/// wants the CPU; the lowest thread priority elsewhere. Best effort: a refusal is logged.
+fn to_idle_priority() {
+    #[cfg(any(target_os = "linux", target_os = "android"))]
+    let set = {
+        use thread_priority::unix::{
+            NormalThreadSchedulePolicy, ThreadSchedulePolicy, set_thread_priority_and_policy,
+            thread_native_id,
+        };
+        set_thread_priority_and_policy(
+            thread_native_id(),
+            thread_priority::ThreadPriority::Min,
+            ThreadSchedulePolicy::Normal(NormalThreadSchedulePolicy::Idle),
+        )
+    };
+    #[cfg(not(any(target_os = "linux", target_os = "android")))]
+    let set = thread_priority::set_current_thread_priority(thread_priority::ThreadPriority::Min);
+    if let Err(e) = set {
+        tracing::warn!(error = ?e, "the demo's evaluation thread keeps its normal priority");
+    }
+}
+
+/// The robots' rounds, the waits for the training to settle and the last retraining.
+/// `stopped` tells whether the evaluating thread ended early (it failed).
+fn drive_robots(
+    rt: &tokio::runtime::Runtime,
+    args: &DemoArgs,
+    ui: &Ui,
+    server: &InProcessServer,
+    robots: &Robots,
+    evals: &Evaluations,
+    stopped: &dyn Fn() -> bool,
+) -> anyhow::Result<()> {
+    let round = if !args.pause || args.update_interval == 0 {
+        args.interactions
+    } else {
+        args.update_interval
+    };
+    let check = || -> anyhow::Result<()> {
+        anyhow::ensure!(!stopped(), "the evaluation of the model versions stopped");
+        Ok(())
+    };
+    let bar = ui.multi.add(ProgressBar::new(args.interactions));
+    bar.set_style(style(
+        "interactions {bar:30} {pos}/{len} [{elapsed_precise}] {msg}",
+    )?);
+    let store = &server.state.store;
+    let mut target = 0u64;
+    while target < args.interactions {
+        if args.pause {
+            // Strict rounds: the robots act on a version only once it is evaluated.
+            while evals.points().0.len() < rt.block_on(store.list_model_versions())?.len() {
+                check()?;
+                std::thread::sleep(Duration::from_millis(300));
+            }
         }
         target = (target + round).min(args.interactions);
-        crate::progress::say(&ui.status, format!("robots working; latest {latest}"));
+        crate::progress::say(
+            &ui.status,
+            format!("robots working; latest {}", evals.latest()),
+        );
         robots.work_until(target, || {
+            check()?;
             let n = rt.block_on(store.count_interactions())?;
             let (pos, neg) = rt.block_on(store.label_outcomes(Some(0)))?;
             bar.set_position(n);
@@ -751,12 +928,16 @@ fn rounds(
         // Let the scheduler train on the round (it is woken by every upload).
         crate::progress::say(
             &ui.status,
-            format!("retraining on {target} interactions; latest {latest}"),
+            format!(
+                "retraining on {target} interactions; latest {}",
+                evals.latest()
+            ),
         );
         let t = Instant::now();
         while !(t.elapsed() > Duration::from_secs(1)
             && training_settled(rt, store, args.update_interval)?)
         {
+            check()?;
             std::thread::sleep(Duration::from_millis(300));
         }
         if target >= args.interactions && args.update_interval > 0 {
@@ -768,7 +949,8 @@ fn rounds(
                 crate::progress::say(
                     &ui.status,
                     format!(
-                        "last retraining, on the {pending} interactions since the last run; latest {latest}"
+                        "last retraining, on the {pending} interactions since the last run; latest {}",
+                        evals.latest()
                     ),
                 );
                 let outcome = rt.block_on(server.scheduler.flush())?;
@@ -784,7 +966,7 @@ fn rounds(
         }
     }
     bar.finish();
-    Ok((points, evaluated))
+    Ok(())
 }
 
 /// Stage 6: stops the robots and the server and gathers the report's numbers.
@@ -888,4 +1070,34 @@ fn training_settled(
     let (pending, _) = rt.block_on(store.labelled_interactions_after(upto))?;
     let (positives, _) = rt.block_on(store.label_outcomes(None))?;
     Ok(!running && (interval == 0 || (pending as u64) < interval || positives == 0))
+}
+
+#[cfg(test)]
+mod tests {
+    /// The evaluating thread's tract engine starts its matmul threads after the thread went
+    /// idle; they must be idle too, or they would take the CPU from the training.
+    #[cfg(target_os = "linux")]
+    #[test]
+    fn threads_started_by_an_idle_thread_are_idle() {
+        use thread_priority::unix::{
+            NormalThreadSchedulePolicy, ThreadSchedulePolicy, thread_schedule_policy,
+        };
+        let idle = ThreadSchedulePolicy::Normal(NormalThreadSchedulePolicy::Idle);
+        let (own, child) = std::thread::spawn(|| {
+            super::to_idle_priority();
+            let child = std::thread::spawn(|| thread_schedule_policy().unwrap())
+                .join()
+                .unwrap();
+            (thread_schedule_policy().unwrap(), child)
+        })
+        .join()
+        .unwrap();
+        assert_eq!(own, idle);
+        assert_eq!(child, idle);
+        assert_ne!(
+            thread_schedule_policy().unwrap(),
+            idle,
+            "the caller keeps its own"
+        );
+    }
 }

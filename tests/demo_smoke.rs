@@ -55,6 +55,22 @@ fn tiny_demo_finishes_and_writes_its_report() {
         .as_array()
         .expect("versions in report.json");
     assert!(!versions.is_empty(), "{report}");
+    // Every version is evaluated, the last retraining's too: the pretrained one and one per
+    // training run that registered a model.
+    let trained = report["training"]
+        .as_array()
+        .expect("training runs in report.json")
+        .iter()
+        .filter(|r| r["result"].is_string())
+        .count();
+    assert_eq!(versions.len(), 1 + trained, "{report}");
+    let mut names: Vec<&str> = versions
+        .iter()
+        .map(|v| v["version"].as_str().unwrap())
+        .collect();
+    names.sort_unstable();
+    names.dedup();
+    assert_eq!(names.len(), versions.len(), "each version once: {names:?}");
     // Every version and the bottom-up baseline carry the first-proposals shares.
     for split in versions
         .iter()
