@@ -280,30 +280,36 @@ impl Evaluator {
 
     /// Scores `model_dir` on both splits.
     pub(crate) fn evaluate(&self, model_dir: &Path) -> anyhow::Result<Evaluated> {
+        self.evaluate_until(model_dir, &ProgressBar::hidden(), &|| false)
+            .map(|done| done.expect("an evaluation that is never stopped finishes"))
+    }
+
+    /// [`Evaluator::evaluate`] that advances `bar` by one per image and asks `stop` before
+    /// every image: `None` once it says true.
+    pub(crate) fn evaluate_until(
+        &self,
+        model_dir: &Path,
+        bar: &ProgressBar,
+        stop: &dyn Fn() -> bool,
+    ) -> anyhow::Result<Option<Evaluated>> {
         let engine = ProposalEngine::load(model_dir, &RuntimeOptions { threads: 2 })
             .with_context(|| format!("loading {}", model_dir.display()))?;
-        let bar = ProgressBar::hidden();
         let opts = ProposalOptions::default();
-        let t = commonfate_model::eval_cli::evaluate_dir(
-            &engine,
-            &self.test_dir,
-            &self.test,
-            &opts,
-            &bar,
-        )?;
-        let v = commonfate_model::eval_cli::evaluate_dir(
-            &engine,
-            &self.val_dir,
-            &self.val,
-            &opts,
-            &bar,
-        )?;
-        Ok(Evaluated {
+        let run = |dir: &Path, gt: &CocoDataset| {
+            commonfate_model::eval_cli::evaluate_dir_until(&engine, dir, gt, &opts, bar, stop)
+        };
+        let Some(t) = run(&self.test_dir, &self.test)? else {
+            return Ok(None);
+        };
+        let Some(v) = run(&self.val_dir, &self.val)? else {
+            return Ok(None);
+        };
+        Ok(Some(Evaluated {
             test: score(&self.test, &t.report, &t.detections)?,
             val: score(&self.val, &v.report, &v.detections)?,
             test_report: t.report,
             test_detections: t.detections,
-        })
+        }))
     }
 }
 
@@ -661,9 +667,10 @@ type EvaluatedVersions = Vec<(String, Evaluated)>;
 /// Stage 5: the rounds. Each round is `--update-interval` interactions when `--pause` is
 /// given (the robots wait while the server retrains on them and the new version is
 /// evaluated: the paper's Algorithm 1), else one round of all of them while the server
-/// retrains beside the robots. A thread of its own evaluates every new model version on the
-/// test and validation sets as it appears, beside the robots and the training, and prints
-/// its scores beside bottom-up's; after the last retraining it evaluates what is left.
+/// retrains beside the robots. Without `--pause` a thread of its own evaluates every new
+/// version on the test and validation sets as it appears, at idle priority, and prints its
+/// scores beside bottom-up's; whatever it has not done when the robots are done is
+/// evaluated here, at normal priority.
 #[allow(clippy::too_many_arguments)]
 fn rounds(
     rt: &tokio::runtime::Runtime,
@@ -675,160 +682,275 @@ fn rounds(
     bottom_up: &BottomUpScore,
     started: Instant,
 ) -> anyhow::Result<(Vec<VersionPoint>, EvaluatedVersions)> {
-    let evals = Evaluations::default();
-    let store = &server.state.store;
+    let ctx = EvalContext {
+        rt,
+        server,
+        evaluator,
+        ui,
+        bottom_up,
+        started,
+    };
+    let evals = Evaluations::new();
     std::thread::scope(|s| -> anyhow::Result<()> {
-        let evaluating = s.spawn(|| {
-            evaluate_as_they_appear(rt, server, evaluator, ui, bottom_up, started, &evals)
-        });
+        let live = (!args.pause).then(|| s.spawn(|| evaluate_as_they_appear(&ctx, &evals)));
         // Whatever ends the rounds (an error, a panic), the evaluating thread stops too.
         let _stop = StopEvaluating(&evals.phase);
-        let stopped = || evaluating.is_finished();
-        let driven = drive_robots(rt, args, ui, server, robots, &evals, &stopped);
+        let stopped = || live.as_ref().is_some_and(|h| h.is_finished());
+        let rest = || catch_up(&ctx, &evals);
+        let mut driven = drive_robots(&ctx, args, robots, &evals, &stopped, &rest);
         if driven.is_ok() {
             evals.phase.store(FINISH, Ordering::SeqCst);
-        } else {
-            evals.phase.store(ABORT, Ordering::SeqCst);
+            driven = rest();
         }
-        let evaluated = evaluating
-            .join()
-            .map_err(|_| anyhow::anyhow!("the thread evaluating the model versions panicked"))?;
-        // The evaluation's own error first: the rounds stop because of it.
-        evaluated.context("evaluating a model version")?;
+        evals.phase.store(ABORT, Ordering::SeqCst);
+        if let Some(h) = live {
+            h.join()
+                .map_err(|_| anyhow::anyhow!("the thread evaluating the model versions panicked"))?
+                // The evaluation's own error first: the rounds stop because of it.
+                .context("evaluating a model version")?;
+        }
         driven
     })?;
-    // Every version the store holds was evaluated (the evaluating thread's last pass came
-    // after the last retraining).
-    let listed = rt.block_on(store.list_model_versions())?.len();
-    let (points, evaluated) = evals.done.into_inner().unwrap_or_else(|e| e.into_inner());
+    let listed = rt.block_on(server.state.store.list_model_versions())?.len();
+    let mut done = evals
+        .state
+        .into_inner()
+        .unwrap_or_else(|e| e.into_inner())
+        .done;
+    done.sort_by_key(|d| d.id);
     anyhow::ensure!(
-        points.len() == listed,
+        done.len() == listed,
         "{} of the {listed} model versions were evaluated",
-        points.len()
+        done.len()
     );
-    Ok((points, evaluated))
+    Ok(done
+        .into_iter()
+        .map(|d| (d.point, (d.version, d.evaluated)))
+        .unzip())
 }
 
 /// [`Evaluations::phase`]: evaluate versions as they appear.
 const RUN: u8 = 0;
-/// [`Evaluations::phase`]: the rounds are over; evaluate what is left, then stop.
+/// [`Evaluations::phase`]: the robots are done; finish the version at hand, start no other.
 const FINISH: u8 = 1;
-/// [`Evaluations::phase`]: stop at once (the rounds failed).
+/// [`Evaluations::phase`]: drop the version at hand before its next image and stop.
 const ABORT: u8 = 2;
 
-/// The model versions evaluated so far, shared by the thread that evaluates them and the
-/// rounds that report the latest.
+/// How long the rounds wait for the evaluating thread's version while it completes no
+/// image (other processes hold the CPU it runs on) before evaluating it themselves.
+const STALLED: Duration = Duration::from_secs(10);
+
+/// What evaluating a version needs.
+struct EvalContext<'a> {
+    rt: &'a tokio::runtime::Runtime,
+    server: &'a InProcessServer,
+    evaluator: &'a Evaluator,
+    ui: &'a Ui,
+    bottom_up: &'a BottomUpScore,
+    started: Instant,
+}
+
+/// One evaluated version.
+struct Done {
+    id: i64,
+    version: String,
+    point: VersionPoint,
+    evaluated: Evaluated,
+}
+
 #[derive(Default)]
+struct EvalState {
+    done: Vec<Done>,
+    /// The version the evaluating thread is at.
+    busy: Option<i64>,
+}
+
+/// The versions evaluated so far, shared by the evaluating thread and the rounds.
 struct Evaluations {
-    done: std::sync::Mutex<(Vec<VersionPoint>, EvaluatedVersions)>,
+    state: std::sync::Mutex<EvalState>,
     phase: std::sync::atomic::AtomicU8,
+    /// The evaluating thread's images, one per image done.
+    images: ProgressBar,
 }
 
 impl Evaluations {
-    fn points(&self) -> std::sync::MutexGuard<'_, (Vec<VersionPoint>, EvaluatedVersions)> {
-        self.done.lock().unwrap_or_else(|e| e.into_inner())
+    fn new() -> Self {
+        Self {
+            state: Default::default(),
+            phase: Default::default(),
+            images: ProgressBar::hidden(),
+        }
+    }
+
+    fn lock(&self) -> std::sync::MutexGuard<'_, EvalState> {
+        self.state.lock().unwrap_or_else(|e| e.into_inner())
+    }
+
+    fn phase(&self) -> u8 {
+        self.phase.load(Ordering::SeqCst)
+    }
+
+    /// Keeps `d` unless its version is already evaluated.
+    fn add(&self, d: Done) {
+        let mut st = self.lock();
+        if !st.done.iter().any(|x| x.id == d.id) {
+            st.done.push(d);
+        }
     }
 
     /// The last evaluated version's test scores, for the progress lines.
     fn latest(&self) -> String {
-        self.points()
-            .0
-            .last()
-            .map(|p| {
+        self.lock()
+            .done
+            .iter()
+            .max_by_key(|d| d.id)
+            .map(|d| {
                 format!(
                     "{} test AP@0.5 {:.3} AP@0.3 {:.3}",
-                    p.version, p.test.ap50, p.test.ap30
+                    d.version, d.point.test.ap50, d.point.test.ap30
                 )
             })
             .unwrap_or_else(|| "-".into())
     }
 }
 
-/// Sets [`ABORT`] when dropped unless the rounds already set [`FINISH`].
+/// Sets [`ABORT`] when dropped.
 struct StopEvaluating<'a>(&'a std::sync::atomic::AtomicU8);
 
 impl Drop for StopEvaluating<'_> {
     fn drop(&mut self) {
-        let _ = self
-            .0
-            .compare_exchange(RUN, ABORT, Ordering::SeqCst, Ordering::SeqCst);
+        self.0.store(ABORT, Ordering::SeqCst);
     }
 }
 
-/// The evaluating thread: every version the store lists and `evals` lacks, oldest first,
-/// until [`FINISH`] (after one last pass) or [`ABORT`].
-fn evaluate_as_they_appear(
-    rt: &tokio::runtime::Runtime,
-    server: &InProcessServer,
-    evaluator: &Evaluator,
-    ui: &Ui,
-    bottom_up: &BottomUpScore,
-    started: Instant,
-    evals: &Evaluations,
-) -> anyhow::Result<()> {
-    let (registry, store) = (&server.state.registry, &server.state.store);
-    // On the CPU time the robots and the training leave: evaluating beside them at the same
-    // priority slowed the retrainings (the flex backend's shards wait for each other when
-    // one is preempted). When nothing else runs it gets both cores, as before.
-    to_idle_priority();
-    loop {
-        // Read before listing: a FINISH seen here comes after the last version registered.
-        let last_pass = evals.phase.load(Ordering::SeqCst) != RUN;
-        let listed = on_workers(rt, {
-            let store = store.clone();
+impl EvalContext<'_> {
+    /// The versions the store lists that `evals` lacks, oldest first.
+    fn unevaluated(
+        &self,
+        evals: &Evaluations,
+    ) -> anyhow::Result<Vec<commonfate_server::store::ModelVersion>> {
+        let listed = on_workers(self.rt, {
+            let store = self.server.state.store.clone();
             async move { store.list_model_versions().await }
         })??;
+        let st = evals.lock();
         let mut fresh: Vec<_> = listed
             .into_iter()
-            .filter(|v| !evals.points().0.iter().any(|p| p.version == v.version))
+            .filter(|v| !st.done.iter().any(|d| d.id == v.id))
             .collect();
         fresh.sort_by_key(|v| v.id);
-        for v in fresh {
-            if evals.phase.load(Ordering::SeqCst) == ABORT {
-                return Ok(());
-            }
-            crate::progress::say(
-                &ui.status,
-                format!("evaluating {} on the val and test splits", v.version),
-            );
-            let ev = evaluator.evaluate(&registry.version_dir(&v))?;
-            let seen = match v.source {
-                commonfate_server::store::ModelSource::Cli => 0,
-                _ => v.interactions_seen.unwrap_or(0) as u64,
-            };
-            let scores = serde_json::json!({"test": ev.test, "val": ev.val});
-            on_workers(rt, {
-                let store = store.clone();
-                async move { store.merge_model_metrics(v.id, &scores).await }
-            })??;
-            crate::progress::println(
-                &ui.status,
-                format!(
-                    "{} ({seen} interactions): test AP@0.3 {:.3} AP@0.5 {:.3}, first {RANKED_FIRST} proposals find {:.0} % of the objects; bottom-up {:.3} / {:.3}, {:.0} %",
-                    v.version,
-                    ev.test.ap30,
-                    ev.test.ap50,
-                    100.0 * ev.test.first_recall,
-                    bottom_up.test.ap30,
-                    bottom_up.test.ap50,
-                    100.0 * bottom_up.test.first_recall
-                ),
-            );
-            let point = VersionPoint {
+        Ok(fresh)
+    }
+
+    /// Evaluates `v`, stores its scores with the version and prints its line; `None` when
+    /// `stop` said so first.
+    fn evaluate(
+        &self,
+        v: &commonfate_server::store::ModelVersion,
+        bar: &ProgressBar,
+        stop: &dyn Fn() -> bool,
+    ) -> anyhow::Result<Option<Done>> {
+        crate::progress::say(
+            &self.ui.status,
+            format!("evaluating {} on the val and test splits", v.version),
+        );
+        let dir = self.server.state.registry.version_dir(v);
+        let Some(ev) = self.evaluator.evaluate_until(&dir, bar, stop)? else {
+            return Ok(None);
+        };
+        let seen = match v.source {
+            commonfate_server::store::ModelSource::Cli => 0,
+            _ => v.interactions_seen.unwrap_or(0) as u64,
+        };
+        let scores = serde_json::json!({"test": ev.test, "val": ev.val});
+        let id = v.id;
+        on_workers(self.rt, {
+            let store = self.server.state.store.clone();
+            async move { store.merge_model_metrics(id, &scores).await }
+        })??;
+        let b = &self.bottom_up.test;
+        crate::progress::println(
+            &self.ui.status,
+            format!(
+                "{} ({seen} interactions): test AP@0.3 {:.3} AP@0.5 {:.3}, first {RANKED_FIRST} proposals find {:.0} % of the objects; bottom-up {:.3} / {:.3}, {:.0} %",
+                v.version,
+                ev.test.ap30,
+                ev.test.ap50,
+                100.0 * ev.test.first_recall,
+                b.ap30,
+                b.ap50,
+                100.0 * b.first_recall
+            ),
+        );
+        Ok(Some(Done {
+            id,
+            version: v.version.clone(),
+            point: VersionPoint {
                 version: v.version.clone(),
                 interactions: seen,
-                at_s: started.elapsed().as_secs_f64(),
+                at_s: self.started.elapsed().as_secs_f64(),
                 test: ev.test.clone(),
                 val: ev.val.clone(),
-            };
-            let mut done = evals.points();
-            done.0.push(point);
-            done.1.push((v.version.clone(), ev));
+            },
+            evaluated: ev,
+        }))
+    }
+}
+
+/// The evaluating thread, at idle priority: every version the store lists and `evals`
+/// lacks, oldest first, while the phase is [`RUN`]; the version at hand is finished under
+/// [`FINISH`] and dropped under [`ABORT`].
+fn evaluate_as_they_appear(ctx: &EvalContext<'_>, evals: &Evaluations) -> anyhow::Result<()> {
+    // On the CPU time the robots and the training leave: evaluating beside them at the same
+    // priority slowed the retrainings (the flex backend's shards wait for each other when
+    // one is preempted). When nothing else runs it gets both cores.
+    to_idle_priority();
+    let stop = || evals.phase() == ABORT;
+    while evals.phase() == RUN {
+        let Some(v) = ctx.unevaluated(evals)?.into_iter().next() else {
+            std::thread::sleep(Duration::from_millis(300));
+            continue;
+        };
+        evals.lock().busy = Some(v.id);
+        let done = ctx.evaluate(&v, &evals.images, &stop);
+        evals.lock().busy = None;
+        match done? {
+            Some(d) => evals.add(d),
+            None => break,
         }
-        if last_pass {
+    }
+    Ok(())
+}
+
+/// Evaluates, on the calling thread, every listed version not yet evaluated. The one the
+/// evaluating thread is at is left to it while it advances; when it completes no image for
+/// [`STALLED`], it is told to drop it and the version is evaluated here.
+fn catch_up(ctx: &EvalContext<'_>, evals: &Evaluations) -> anyhow::Result<()> {
+    let mut leave_busy = true;
+    loop {
+        let todo = ctx.unevaluated(evals)?;
+        let busy = evals.lock().busy.filter(|_| leave_busy);
+        if let Some(v) = todo.iter().find(|v| Some(v.id) != busy) {
+            if let Some(d) = ctx.evaluate(v, &ProgressBar::hidden(), &|| false)? {
+                evals.add(d);
+            }
+            continue;
+        }
+        let Some(b) = busy else {
             return Ok(());
+        };
+        let (mut seen, mut since) = (evals.images.position(), Instant::now());
+        while evals.lock().busy == Some(b) {
+            std::thread::sleep(Duration::from_millis(300));
+            let now = evals.images.position();
+            if now != seen {
+                (seen, since) = (now, Instant::now());
+            } else if since.elapsed() > STALLED {
+                evals.phase.store(ABORT, Ordering::SeqCst);
+                leave_busy = false;
+                break;
+            }
         }
-        std::thread::sleep(Duration::from_millis(300));
     }
 }
 
@@ -867,16 +989,17 @@ fn to_idle_priority() {
 }
 
 /// The robots' rounds, the waits for the training to settle and the last retraining.
-/// `stopped` tells whether the evaluating thread ended early (it failed).
+/// `stopped` tells whether the evaluating thread ended early (it failed); with `--pause`,
+/// `catch_up` evaluates what is new before every round.
 fn drive_robots(
-    rt: &tokio::runtime::Runtime,
+    ctx: &EvalContext<'_>,
     args: &DemoArgs,
-    ui: &Ui,
-    server: &InProcessServer,
     robots: &Robots,
     evals: &Evaluations,
     stopped: &dyn Fn() -> bool,
+    catch_up: &dyn Fn() -> anyhow::Result<()>,
 ) -> anyhow::Result<()> {
+    let (rt, ui, server) = (ctx.rt, ctx.ui, ctx.server);
     let round = if !args.pause || args.update_interval == 0 {
         args.interactions
     } else {
@@ -895,10 +1018,7 @@ fn drive_robots(
     while target < args.interactions {
         if args.pause {
             // Strict rounds: the robots act on a version only once it is evaluated.
-            while evals.points().0.len() < rt.block_on(store.list_model_versions())?.len() {
-                check()?;
-                std::thread::sleep(Duration::from_millis(300));
-            }
+            catch_up()?;
         }
         target = (target + round).min(args.interactions);
         crate::progress::say(

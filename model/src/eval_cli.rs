@@ -148,10 +148,27 @@ pub fn evaluate_dir(
     options: &ProposalOptions,
     progress: &ProgressBar,
 ) -> anyhow::Result<EvalOutcome> {
+    evaluate_dir_until(engine, coco_dir, gt, options, progress, &|| false)
+        .map(|done| done.expect("an evaluation that is never stopped finishes"))
+}
+
+/// [`evaluate_dir`] that asks `stop` before every image, and gives `None` (the images done
+/// so far are dropped) once it answers true.
+pub fn evaluate_dir_until(
+    engine: &ProposalEngine,
+    coco_dir: &Path,
+    gt: &CocoDataset,
+    options: &ProposalOptions,
+    progress: &ProgressBar,
+    stop: &dyn Fn() -> bool,
+) -> anyhow::Result<Option<EvalOutcome>> {
     let mut detections = Vec::new();
     let mut sum = StageTimings::default();
     let mut warmed = None;
     for img in &gt.images {
+        if stop() {
+            return Ok(None);
+        }
         let path = CocoDataset::image_path(coco_dir, img);
         let rgb = image::open(&path)
             .with_context(|| format!("reading {}", path.display()))?
@@ -184,11 +201,11 @@ pub fn evaluate_dir(
         progress.inc(1);
     }
     let report = evaluate(gt, &detections).context("evaluating the detections")?;
-    Ok(EvalOutcome {
+    Ok(Some(EvalOutcome {
         report,
         detections,
         mean_timings: mean_timings(&sum, gt.images.len()),
-    })
+    }))
 }
 
 /// Runs `commonfate eval`.

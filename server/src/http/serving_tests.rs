@@ -630,6 +630,19 @@ async fn segment_matches_eval_predictions_on_sim_test_images() {
         &indicatif::ProgressBar::hidden(),
     )
     .unwrap();
+    // Told to stop before the second image: no outcome, and the second image never run.
+    let bar = indicatif::ProgressBar::hidden();
+    let stopped = commonfate_model::eval_cli::evaluate_dir_until(
+        &engine,
+        &coco,
+        &gt,
+        &commonfate_model::proposals::ProposalOptions::default(),
+        &bar,
+        &|| bar.position() >= 1,
+    )
+    .unwrap();
+    assert!(stopped.is_none());
+    assert_eq!(bar.position(), 1);
     let mut compared = 0;
     for img in &gt.images {
         let bytes =
