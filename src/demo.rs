@@ -725,7 +725,10 @@ fn rounds(
     );
     Ok(done
         .into_iter()
-        .map(|d| (d.point, (d.version, d.evaluated)))
+        .map(|d| {
+            let version = d.point.version.clone();
+            (d.point, (version, d.evaluated))
+        })
         .unzip())
 }
 
@@ -753,7 +756,6 @@ struct EvalContext<'a> {
 /// One evaluated version.
 struct Done {
     id: i64,
-    version: String,
     point: VersionPoint,
     evaluated: Evaluated,
 }
@@ -807,7 +809,7 @@ impl Evaluations {
             .map(|d| {
                 format!(
                     "{} test AP@0.5 {:.3} AP@0.3 {:.3}",
-                    d.version, d.point.test.ap50, d.point.test.ap30
+                    d.point.version, d.point.test.ap50, d.point.test.ap30
                 )
             })
             .unwrap_or_else(|| "-".into())
@@ -884,7 +886,6 @@ impl EvalContext<'_> {
         );
         Ok(Some(Done {
             id,
-            version: v.version.clone(),
             point: VersionPoint {
                 version: v.version.clone(),
                 interactions: seen,
