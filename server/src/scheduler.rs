@@ -372,6 +372,7 @@ impl Scheduler {
         // The store's examples and the replayed sets (--replay-coco), repeated to their share
         // of the positives; with the replay's (images, repeats).
         type Data = (Arc<dyn Dataset>, Option<(usize, usize)>);
+        let loading = std::time::Instant::now();
         let (data, replay) = tokio::task::spawn_blocking(move || -> anyhow::Result<Data> {
             let mut images = Vec::with_capacity(rows.len());
             // The crop around a background window without an extent: the positives' median.
@@ -381,36 +382,31 @@ impl Scheduler {
                 .collect();
             extents.sort_by(f64::total_cmp);
             let typical = extents.get(extents.len() / 2).copied().unwrap_or(64.0);
-            for r in &rows {
-                let bytes = blobs
-                    .get(&r.image_sha256)?
-                    .with_context(|| format!("image blob {} is missing", r.image_sha256))?;
-                // The stored view's size is the most its image may declare.
-                let stored_limits =
-                    crate::imageio::PixelLimits::at_most(u64::from(r.width) * u64::from(r.height));
-                let rgb = crate::imageio::decode_sniffed(&bytes, &stored_limits)
-                    .with_context(|| format!("decoding the image of label {}", r.label.id))?;
-                if let Some(w) = r.negative_window {
-                    images.push(TrainImage::background(
-                        format!("label-{}", r.label.id),
-                        &rgb,
-                        w,
-                        typical,
-                    ));
-                    continue;
-                }
-                let rle = r.label.rle.as_ref().context("positive without a mask")?;
-                let mask =
-                    Mask::from_rle(rle).with_context(|| format!("mask of label {}", r.label.id))?;
-                let mut image = TrainImage::new(
-                    format!("label-{}", r.label.id),
-                    rgb,
-                    std::slice::from_ref(&mask),
-                );
-                if r.label.reason == Reason::NotHeld.as_str() {
-                    image = image.score_only();
-                }
-                images.push(image);
+            // Decoding is most of the loading: the rows are split in order over the cores.
+            let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
+            let chunk = rows.len().div_ceil(threads).max(1);
+            let decoded: Vec<anyhow::Result<Vec<TrainImage>>> = std::thread::scope(|s| {
+                let parts: Vec<_> = rows
+                    .chunks(chunk)
+                    .map(|part| {
+                        let blobs = &blobs;
+                        s.spawn(move || {
+                            part.iter()
+                                .map(|r| train_image(r, blobs, typical))
+                                .collect::<anyhow::Result<Vec<_>>>()
+                        })
+                    })
+                    .collect();
+                parts
+                    .into_iter()
+                    .map(|h| {
+                        h.join()
+                            .unwrap_or_else(|_| Err(anyhow::anyhow!("a decoding thread panicked")))
+                    })
+                    .collect()
+            });
+            for part in decoded {
+                images.extend(part?);
             }
             let set = TrainSet::from_images("interaction store", images);
             let mut replay: Option<TrainSet> = None;
@@ -433,6 +429,13 @@ impl Scheduler {
             })
         })
         .await??;
+        let load_seconds = loading.elapsed().as_secs_f64();
+        tracing::info!(
+            run = run_id,
+            examples = data.len(),
+            seconds = load_seconds,
+            "training examples loaded"
+        );
         let net_cfg = NetConfig::preset(&self.config.train_preset)?;
         let cfg = TrainConfig {
             steps,
@@ -455,6 +458,7 @@ impl Scheduler {
         .await??;
         let last = report.log.last();
         let mut metrics = serde_json::json!({
+            "load_seconds": load_seconds,
             "train_seconds": report.seconds,
             "steps_trained": last.map(|e| e.step),
             "loss": last.map(|e| e.loss),
@@ -535,6 +539,42 @@ impl Scheduler {
             message,
         })
     }
+}
+
+/// One stored example as a training image: its view decoded, with its mask (a positive) or
+/// the crop around its background window (a negative, `typical` its size if it has none).
+fn train_image(
+    r: &crate::store::ExampleRow,
+    blobs: &crate::store::BlobStore,
+    typical: f64,
+) -> anyhow::Result<TrainImage> {
+    let bytes = blobs
+        .get(&r.image_sha256)?
+        .with_context(|| format!("image blob {} is missing", r.image_sha256))?;
+    // The stored view's size is the most its image may declare.
+    let stored_limits =
+        crate::imageio::PixelLimits::at_most(u64::from(r.width) * u64::from(r.height));
+    let rgb = crate::imageio::decode_sniffed(&bytes, &stored_limits)
+        .with_context(|| format!("decoding the image of label {}", r.label.id))?;
+    if let Some(w) = r.negative_window {
+        return Ok(TrainImage::background(
+            format!("label-{}", r.label.id),
+            &rgb,
+            w,
+            typical,
+        ));
+    }
+    let rle = r.label.rle.as_ref().context("positive without a mask")?;
+    let mask = Mask::from_rle(rle).with_context(|| format!("mask of label {}", r.label.id))?;
+    let mut image = TrainImage::new(
+        format!("label-{}", r.label.id),
+        rgb,
+        std::slice::from_ref(&mask),
+    );
+    if r.label.reason == Reason::NotHeld.as_str() {
+        image = image.score_only();
+    }
+    Ok(image)
 }
 
 #[cfg(test)]

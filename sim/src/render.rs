@@ -203,6 +203,16 @@ fn light_factor(cam: usize, light: &super::scene::Light) -> Arc<Vec<f32>> {
     })
 }
 
+/// `v.round() as u8` for `v` in 0..=255 (NaN gives 0, as the cast does), without the libm
+/// call `f32::round` compiles to: the last pass rounds three values per pixel, and the call
+/// was a fifth of a frame's time. Exact: `v - trunc(v)` is computed without rounding error for
+/// these magnitudes, and ties round up, as `f32::round` does for positive values.
+#[inline]
+fn round_to_u8(v: f32) -> u8 {
+    let t = v as u8;
+    t + u8::from(v - f32::from(t) >= 0.5)
+}
+
 /// Renders `scene` through camera `cam`; returns the image and its id map.
 pub(crate) fn render(scene: &Scene, cam: usize, noise: Noise) -> (RgbImage, Vec<u32>) {
     let camera = &rig()[cam];
@@ -282,7 +292,7 @@ pub(crate) fn render(scene: &Scene, cam: usize, noise: Noise) -> (RgbImage, Vec<
         for ch in 0..3 {
             let z = table[((h >> (ch * 12)) & 0xfff) as usize];
             let v = c[ch] * f * tint[ch] + z * sigma;
-            o[ch] = v.clamp(0.0, 255.0).round() as u8;
+            o[ch] = round_to_u8(v.clamp(0.0, 255.0));
         }
     }
     let image =
@@ -346,6 +356,29 @@ mod tests {
             );
             assert_ne!(a, c);
         }
+    }
+
+    #[test]
+    fn round_to_u8_is_f32_round() {
+        let check = |v: f32| {
+            let want = v.round() as u8;
+            assert_eq!(round_to_u8(v), want, "{v:e} ({:#x})", v.to_bits());
+        };
+        // Every half and whole step and the floats on either side of it.
+        for k in 0..=510u16 {
+            let x = f32::from(k) * 0.5;
+            for v in [x.next_down(), x, x.next_up()] {
+                if (0.0..=255.0).contains(&v) {
+                    check(v);
+                }
+            }
+        }
+        // A spread of all the floats in 0..=255, subnormals included.
+        let top = 255f32.to_bits();
+        for bits in (0..=top).step_by(4099) {
+            check(f32::from_bits(bits));
+        }
+        check(f32::NAN);
     }
 
     #[test]

@@ -745,6 +745,7 @@ async fn scheduler_trains_from_scratch_then_fine_tunes_and_swaps() {
         (Some("v1"), Some(6))
     );
     assert!(v2.metrics["train_seconds"].as_f64().unwrap() > 0.0);
+    assert!(v2.metrics["load_seconds"].as_f64().unwrap() > 0.0);
     let (_, r, _) = segment(&app, "", "image/png", scene_png(64, 48)).await;
     assert_eq!(r["model_version"], "v2");
 
@@ -850,6 +851,44 @@ async fn a_replay_set_that_cannot_be_read_stops_the_start() {
         panic!("an empty replay set is an error")
     };
     assert!(format!("{e:#}").contains("no annotation"), "{e:#}");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_run_whose_image_blob_is_gone_fails_naming_it_and_registers_nothing() {
+    use crate::scheduler::StepOutcome;
+    use crate::store::{ExampleFilter, RunState};
+    let app = TestApp::new(fast_training).await;
+    upload_synth(&app, 1..7).await;
+    // The decoding is split over threads: take away the image of the last example, so the
+    // error comes from the last part.
+    let rows = app
+        .state
+        .store
+        .list_examples(&ExampleFilter::default())
+        .await
+        .unwrap();
+    let gone = &rows.last().unwrap().image_sha256;
+    let blobs = app.state.store.blobs();
+    std::fs::remove_file(blobs.path(gone).unwrap()).unwrap();
+    let StepOutcome::Ran { state, version, .. } = scheduler(&app).step().await.unwrap() else {
+        panic!("a run was due")
+    };
+    assert_eq!((state, version), (RunState::Failed, None));
+    let (_, b, _) = app.get("/training").await;
+    let t: Value = serde_json::from_slice(&b).unwrap();
+    let message = t["runs"][0]["message"].as_str().unwrap();
+    assert!(
+        message.contains(&format!("image blob {gone} is missing")),
+        "{t}"
+    );
+    assert!(
+        app.state
+            .store
+            .list_model_versions()
+            .await
+            .unwrap()
+            .is_empty()
+    );
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
