@@ -853,32 +853,19 @@ async fn a_replay_set_that_cannot_be_read_stops_the_start() {
     assert!(format!("{e:#}").contains("no annotation"), "{e:#}");
 }
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn a_run_whose_image_blob_is_gone_fails_naming_it_and_registers_nothing() {
+/// Runs the due training step, which must fail with `message` in the run's message (as
+/// `GET /training` lists it) and leave the store without a model version.
+async fn step_fails_registering_nothing(app: &TestApp, message: &str) {
     use crate::scheduler::StepOutcome;
-    use crate::store::{ExampleFilter, RunState};
-    let app = TestApp::new(fast_training).await;
-    upload_synth(&app, 1..7).await;
-    // The decoding is split over threads: take away the image of the last example, so the
-    // error comes from the last part.
-    let rows = app
-        .state
-        .store
-        .list_examples(&ExampleFilter::default())
-        .await
-        .unwrap();
-    let gone = &rows.last().unwrap().image_sha256;
-    let blobs = app.state.store.blobs();
-    std::fs::remove_file(blobs.path(gone).unwrap()).unwrap();
-    let StepOutcome::Ran { state, version, .. } = scheduler(&app).step().await.unwrap() else {
+    use crate::store::RunState;
+    let StepOutcome::Ran { state, version, .. } = scheduler(app).step().await.unwrap() else {
         panic!("a run was due")
     };
     assert_eq!((state, version), (RunState::Failed, None));
     let (_, b, _) = app.get("/training").await;
     let t: Value = serde_json::from_slice(&b).unwrap();
-    let message = t["runs"][0]["message"].as_str().unwrap();
     assert!(
-        message.contains(&format!("image blob {gone} is missing")),
+        t["runs"][0]["message"].as_str().unwrap().contains(message),
         "{t}"
     );
     assert!(
@@ -892,9 +879,26 @@ async fn a_run_whose_image_blob_is_gone_fails_naming_it_and_registers_nothing() 
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_run_whose_image_blob_is_gone_fails_naming_it_and_registers_nothing() {
+    use crate::store::ExampleFilter;
+    let app = TestApp::new(fast_training).await;
+    upload_synth(&app, 1..7).await;
+    // The decoding is split over threads: take away the image of the last example, so the
+    // error comes from the last part.
+    let rows = app
+        .state
+        .store
+        .list_examples(&ExampleFilter::default())
+        .await
+        .unwrap();
+    let gone = &rows.last().unwrap().image_sha256;
+    let blobs = app.state.store.blobs();
+    std::fs::remove_file(blobs.path(gone).unwrap()).unwrap();
+    step_fails_registering_nothing(&app, &format!("image blob {gone} is missing")).await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_server_without_the_training_lease_registers_no_version() {
-    use crate::scheduler::StepOutcome;
-    use crate::store::RunState;
     let Some(app) = TestApp::on_postgres(fast_training).await else {
         eprintln!("COMMONFATE_TEST_POSTGRES_URL is not set: the lease fence test is skipped");
         return;
@@ -910,27 +914,7 @@ async fn a_server_without_the_training_lease_registers_no_version() {
             .unwrap()
     );
     assert!(!app.state.leadership.renew(&app.state.store).await);
-    let StepOutcome::Ran { state, version, .. } = scheduler(&app).step().await.unwrap() else {
-        panic!("a run was due")
-    };
-    assert_eq!((state, version), (RunState::Failed, None));
-    let (_, b, _) = app.get("/training").await;
-    let t: Value = serde_json::from_slice(&b).unwrap();
-    assert!(
-        t["runs"][0]["message"]
-            .as_str()
-            .unwrap()
-            .contains("lost the training lease"),
-        "{t}"
-    );
-    assert!(
-        app.state
-            .store
-            .list_model_versions()
-            .await
-            .unwrap()
-            .is_empty()
-    );
+    step_fails_registering_nothing(&app, "lost the training lease").await;
     assert_eq!(app.state.engine.active_version(), None);
 }
 
