@@ -40,7 +40,7 @@ pub enum MultipartError {
 }
 
 fn contains(haystack: &[u8], needle: &[u8]) -> bool {
-    haystack.windows(needle.len()).any(|w| w == needle)
+    memchr::memmem::find(haystack, needle).is_some()
 }
 
 fn header_safe(s: &str) -> bool {
@@ -112,11 +112,11 @@ pub fn parse(body: &[u8], boundary: &str) -> Option<Vec<FormPart>> {
             return Some(out);
         }
         rest = rest.strip_prefix(b"\r\n")?;
-        let head_end = rest.windows(4).position(|w| w == b"\r\n\r\n")?;
+        let head_end = memchr::memmem::find(rest, b"\r\n\r\n")?;
         let head = std::str::from_utf8(&rest[..head_end]).ok()?;
         rest = &rest[head_end + 4..];
         let sep = format!("\r\n{delim}");
-        let end = rest.windows(sep.len()).position(|w| w == sep.as_bytes())?;
+        let end = memchr::memmem::find(rest, sep.as_bytes())?;
         let mut name = None;
         let mut content_type = String::from("text/plain");
         for line in head.split("\r\n") {
