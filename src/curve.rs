@@ -35,7 +35,7 @@ use commonfate_sim::{Split, WorldConfig};
 use indicatif::{ProgressBar, ProgressStyle};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 use crate::demo::{Evaluator, SplitScore, score};
 use crate::experiments::mean_std;
@@ -48,8 +48,15 @@ pub struct CurveArgs {
     #[arg(long, default_value = "commonfate-curve")]
     pub out: PathBuf,
     /// Replace --out if it exists.
-    #[arg(long)]
+    #[arg(long, conflicts_with = "resume")]
     pub force: bool,
+    /// Go on with the run in --out where it stopped, with the same arguments (but
+    /// --loss-seeds and --ablate-windows, which may add comparisons to a finished run): what
+    /// its curve.json holds is kept, the pool is read back from OUT/checkpoint/pool.cbor, and
+    /// only the stages and comparisons still missing run. The result is the one an
+    /// uninterrupted run gives.
+    #[arg(long)]
+    pub resume: bool,
     /// Cumulative interaction budgets, one stage each, comma separated and increasing.
     #[arg(long, value_delimiter = ',', default_value = "250,1000,4000,16000")]
     pub budgets: Vec<u64>,
@@ -134,7 +141,7 @@ pub struct CurveArgs {
 }
 
 /// One scored model.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct Point {
     /// Which chain: `active`, `strong`, `passive-pairs`, `bottom-up`, `loss-ce`, `loss-rsl`.
     pub chain: String,
@@ -153,7 +160,7 @@ pub struct Point {
 }
 
 /// One stage's collection.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct Stage {
     /// Cumulative budget at its end.
     pub budget: u64,
@@ -177,15 +184,22 @@ pub struct Stage {
     pub steps: usize,
 }
 
+fn one() -> u32 {
+    1
+}
+
 /// `curve.json`.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct CurveReport {
     /// The arguments.
     pub args: serde_json::Value,
     /// Machine.
     pub machine: String,
-    /// Seconds in all.
+    /// Seconds in all (over every invocation of a resumed run).
     pub seconds: f64,
+    /// Invocations that wrote to it (1 for a run that never stopped).
+    #[serde(default = "one")]
+    pub invocations: u32,
     /// Stages of the active loop.
     pub stages: Vec<Stage>,
     /// Every scored model.
@@ -298,9 +312,114 @@ fn pool_set(pool: &Pool) -> Arc<dyn Dataset> {
     ))
 }
 
-/// Runs the curve.
-pub fn run(args: CurveArgs) -> anyhow::Result<()> {
-    let started = Instant::now();
+/// What the pool's checkpoint saves beside the examples.
+#[derive(Debug, Serialize, Deserialize)]
+struct Checkpoint {
+    /// Stages whose interactions the pool holds.
+    collected: usize,
+    /// The last of those stages' collection statistics.
+    stats: CollectStats,
+}
+
+/// Where the pool's checkpoint is.
+fn checkpoint_path(out: &Path) -> PathBuf {
+    out.join("checkpoint").join("pool.cbor")
+}
+
+/// The arguments as `curve.json` records them.
+fn args_json(args: &CurveArgs) -> serde_json::Value {
+    serde_json::json!({
+        "budgets": args.budgets, "seed": args.seed, "loss": args.loss,
+        "steps_per_interaction": args.steps_per_interaction, "min_steps": args.min_steps,
+        "max_images": args.max_images, "max_backgrounds": args.max_backgrounds,
+        "background_fraction": args.background_fraction, "workers": args.workers,
+        "policy_scales": args.policy_scales, "policy_windows": args.policy_windows,
+        "background_interval": args.background_interval, "object_interval": args.object_interval,
+        "passive": args.passive, "passive_object_interval": args.passive_object_interval,
+        "passive_steps": args.passive_steps, "test_images": args.test_images,
+        "val_images": args.val_images, "strong": !args.no_strong,
+        "loss_seeds": args.loss_seeds, "ablate_windows": args.ablate_windows,
+        "passive_budget": args.passive_budget, "preset": args.preset,
+        "label_config": args.label_config,
+    })
+}
+
+/// Arguments that a resumed run may change: they only add comparisons at the end.
+const MAY_CHANGE_ON_RESUME: [&str; 2] = ["loss_seeds", "ablate_windows"];
+
+/// A run to go on with: its report so far and its pool, checked against `args`.
+struct Resumed {
+    report: CurveReport,
+    /// The pool and its checkpoint (`None`: no stage had collected yet).
+    pool: Option<(Pool, Checkpoint)>,
+}
+
+fn load_resumed(args: &CurveArgs) -> anyhow::Result<Resumed> {
+    let path = args.out.join("curve.json");
+    let text = std::fs::read_to_string(&path).with_context(|| {
+        format!(
+            "--resume: reading {} (is {} a curve run?)",
+            path.display(),
+            args.out.display()
+        )
+    })?;
+    let report: CurveReport =
+        serde_json::from_str(&text).with_context(|| format!("--resume: {}", path.display()))?;
+    let now = args_json(args);
+    let differ: Vec<String> = now
+        .as_object()
+        .expect("args_json is an object")
+        .iter()
+        .filter(|(k, v)| {
+            !MAY_CHANGE_ON_RESUME.contains(&k.as_str()) && report.args.get(k.as_str()) != Some(v)
+        })
+        .map(|(k, v)| {
+            format!(
+                "{k}: {} before, {v} now",
+                report
+                    .args
+                    .get(k.as_str())
+                    .unwrap_or(&serde_json::Value::Null)
+            )
+        })
+        .collect();
+    if !differ.is_empty() {
+        anyhow::bail!(
+            "--resume: the run in {} had other arguments ({}); only {} may change",
+            args.out.display(),
+            differ.join("; "),
+            MAY_CHANGE_ON_RESUME
+                .map(|k| format!("--{}", k.replace('_', "-")))
+                .join(", ")
+        );
+    }
+    let cp = checkpoint_path(&args.out);
+    let pool = if cp.exists() {
+        let (pool, meta): (Pool, Checkpoint) =
+            crate::harness::pool_file::load(&cp, args.max_images, args.max_backgrounds)?;
+        let done = report.stages.len();
+        if meta.collected != done && meta.collected != done + 1 {
+            anyhow::bail!(
+                "--resume: {} holds {} stages' interactions but curve.json {done} finished stages",
+                cp.display(),
+                meta.collected
+            );
+        }
+        Some((pool, meta))
+    } else if report.stages.is_empty() {
+        None
+    } else {
+        anyhow::bail!(
+            "--resume: {} has {} finished stages but no pool checkpoint {}",
+            args.out.display(),
+            report.stages.len(),
+            cp.display()
+        );
+    };
+    Ok(Resumed { report, pool })
+}
+
+fn check_args(args: &CurveArgs) -> anyhow::Result<()> {
     if args.budgets.is_empty()
         || args.budgets.windows(2).any(|w| w[0] >= w[1])
         || args.budgets[0] == 0
@@ -325,6 +444,13 @@ pub fn run(args: CurveArgs) -> anyhow::Result<()> {
         anyhow::bail!("--steps-per-interaction must be ≥ 0, --workers and --max-images positive");
     }
     MaskLoss::from_name(&args.loss).context("--loss")?;
+    Ok(())
+}
+
+/// Runs the curve (or, with `--resume`, what is missing of it).
+pub fn run(args: CurveArgs) -> anyhow::Result<()> {
+    let started = Instant::now();
+    check_args(&args)?;
     let label = match &args.label_config {
         Some(p) => {
             commonfate_server::label::LabelConfig::from_file(p).map_err(|e| anyhow::anyhow!(e))?
@@ -332,7 +458,12 @@ pub fn run(args: CurveArgs) -> anyhow::Result<()> {
         None => Default::default(),
     };
     let net = NetConfig::preset(&args.preset)?;
-    crate::demo::prepare_out(&args.out, args.force)?;
+    let resumed = if args.resume {
+        Some(load_resumed(&args)?)
+    } else {
+        crate::demo::prepare_out(&args.out, args.force)?;
+        None
+    };
     let sets = args.out.join("sets");
     let models = args.out.join("models");
     std::fs::create_dir_all(&sets)?;
@@ -355,66 +486,129 @@ pub fn run(args: CurveArgs) -> anyhow::Result<()> {
     )?);
     bar.enable_steady_tick(Duration::from_millis(500));
 
-    // 1. Evaluation sets and the bottom-up baseline.
+    // What an earlier invocation finished (nothing for a new run).
+    let (mut points, mut stages, prior, pool, mut pending) = match resumed {
+        Some(r) => {
+            let (pool, pending) = match r.pool {
+                Some((pool, cp)) => {
+                    let pending = (cp.collected > r.report.stages.len()).then_some(cp.stats);
+                    (pool, pending)
+                }
+                None => (Pool::new(args.max_images, args.max_backgrounds), None),
+            };
+            crate::progress::println(
+                &bar,
+                format!(
+                    "resuming {}: {} of {} stages finished{}, {} models scored",
+                    args.out.display(),
+                    r.report.stages.len(),
+                    args.budgets.len(),
+                    if pending.is_some() {
+                        ", the next one's interactions collected"
+                    } else {
+                        ""
+                    },
+                    r.report.points.len()
+                ),
+            );
+            (
+                r.report.points,
+                r.report.stages,
+                (r.report.seconds, r.report.invocations),
+                pool,
+                pending,
+            )
+        }
+        None => (
+            Vec::new(),
+            Vec::new(),
+            (0.0, 0),
+            Pool::new(args.max_images, args.max_backgrounds),
+            None,
+        ),
+    };
+    let has = |points: &[Point], chain: &str, budget: u64, seed: u64| {
+        points
+            .iter()
+            .any(|p| p.chain == chain && p.budget == budget && p.seed == seed)
+    };
+    let write =
+        |stages: &[Stage], points: &[Point]| write_outputs(&args, started, prior, stages, points);
+
+    // 1. Evaluation sets (rendered again on a resume: the same seed gives the same images)
+    // and the bottom-up baseline.
     crate::progress::say(&bar, "rendering the test and validation splits");
+    if args.resume {
+        for split in ["test", "val"] {
+            let d = sets.join(split);
+            if d.exists() {
+                std::fs::remove_dir_all(&d).with_context(|| format!("removing {}", d.display()))?;
+            }
+        }
+    }
     let ev = Evaluator::prepare(&sets, args.test_images, args.val_images, 1)?;
     bar.inc(1);
-    let mut points = Vec::new();
-    let mut stages = Vec::new();
-    crate::progress::say(&bar, "bottom-up proposals on both splits");
-    let (bu_test, bu_test_dets) = crate::experiments::evaluate_bottom_up(&ev.test_dir, &ev.test)?;
-    let (bu_val, bu_val_dets) = crate::experiments::evaluate_bottom_up(&ev.val_dir, &ev.val)?;
-    points.push(Point {
-        chain: "bottom-up".into(),
-        budget: 0,
-        steps: 0,
-        seed: args.seed,
-        test: score(&ev.test, &bu_test, &bu_test_dets)?,
-        val: score(&ev.val, &bu_val, &bu_val_dets)?,
-        train_seconds: 0.0,
-    });
+    if !has(&points, "bottom-up", 0, args.seed) {
+        crate::progress::say(&bar, "bottom-up proposals on both splits");
+        let (bu_test, bu_test_dets) =
+            crate::experiments::evaluate_bottom_up(&ev.test_dir, &ev.test)?;
+        let (bu_val, bu_val_dets) = crate::experiments::evaluate_bottom_up(&ev.val_dir, &ev.val)?;
+        points.push(Point {
+            chain: "bottom-up".into(),
+            budget: 0,
+            steps: 0,
+            seed: args.seed,
+            test: score(&ev.test, &bu_test, &bu_test_dets)?,
+            val: score(&ev.val, &bu_val, &bu_val_dets)?,
+            train_seconds: 0.0,
+        });
+        write(&stages, &points)?;
+    }
     bar.inc(1);
 
     // 2. Passive pretraining.
     let v0 = models.join("v0-passive");
-    let t = Instant::now();
-    crate::demo::pretrain_passive(
-        &sets.join("passive-pretrain"),
-        &v0,
-        &net,
-        (args.passive, args.passive_steps),
-        args.passive_object_interval,
-        MaskLoss::Ce,
-        args.seed,
-        &|n| crate::progress::say(&bar, format!("recording passive pair {n}")),
-        &mut |step, loss| {
-            crate::progress::say(
-                &bar,
-                format!(
-                    "passive pretraining step {step}/{} loss {loss:.3}",
-                    args.passive_steps
-                ),
-            )
-        },
-    )?;
-    let (test, val) = scores(&ev, &v0)?;
-    points.push(Point {
-        chain: "active".into(),
-        budget: 0,
-        steps: 0,
-        seed: args.seed,
-        test: test.clone(),
-        val: val.clone(),
-        train_seconds: t.elapsed().as_secs_f64(),
-    });
-    if !args.no_strong {
+    if !(has(&points, "active", 0, args.seed) && v0.is_dir()) {
+        points.retain(|p| !(p.budget == 0 && (p.chain == "active" || p.chain == "strong")));
+        let t = Instant::now();
+        crate::demo::pretrain_passive(
+            &sets.join("passive-pretrain"),
+            &v0,
+            &net,
+            (args.passive, args.passive_steps),
+            args.passive_object_interval,
+            MaskLoss::Ce,
+            args.seed,
+            &|n| crate::progress::say(&bar, format!("recording passive pair {n}")),
+            &mut |step, loss| {
+                crate::progress::say(
+                    &bar,
+                    format!(
+                        "passive pretraining step {step}/{} loss {loss:.3}",
+                        args.passive_steps
+                    ),
+                )
+            },
+        )?;
+        let (test, val) = scores(&ev, &v0)?;
         points.push(Point {
-            chain: "strong".into(),
-            ..points.last().expect("just pushed").clone()
+            chain: "active".into(),
+            budget: 0,
+            steps: 0,
+            seed: args.seed,
+            test: test.clone(),
+            val: val.clone(),
+            train_seconds: t.elapsed().as_secs_f64(),
         });
+        if !args.no_strong {
+            points.push(Point {
+                chain: "strong".into(),
+                ..points.last().expect("just pushed").clone()
+            });
+        }
+        write(&stages, &points)?;
     }
     bar.inc(1);
-    let write = |stages: &[Stage], points: &[Point]| write_outputs(&args, started, stages, points);
 
     // 3. The active loop, with the strong chain beside it.
     let opts = CollectOptions {
@@ -430,87 +624,126 @@ pub fn run(args: CurveArgs) -> anyhow::Result<()> {
         ..CollectOptions::default()
     };
     // Every stage's examples are offered to one pool, a uniform sample of all of them that
-    // never holds more than its caps (memory stays bounded whatever the budgets).
-    let pool = Pool::new(args.max_images, args.max_backgrounds);
+    // never holds more than its caps (memory stays bounded whatever the budgets). After each
+    // stage's collection it is saved with the stage's statistics, so that a stopped run goes
+    // on from there.
+    let checkpoint = checkpoint_path(&args.out);
     let (mut prev, mut prev_strong) = (v0.clone(), v0.clone());
     let (mut steps_so_far, mut prev_budget) = (0usize, 0u64);
     let mut parent_of_last = v0.clone();
     for (k, &budget) in args.budgets.iter().enumerate() {
         let new = budget - prev_budget;
-        let acted_on = prev
-            .file_name()
-            .map_or(String::new(), |f| f.to_string_lossy().into_owned());
-        let stats = collect(
-            Some(&prev),
-            new,
-            args.seed * 100 + k as u64,
-            &opts,
-            &pool,
-            &|n| {
-                if n % 50 == 0 {
-                    crate::progress::say(
-                        &bar,
-                        format!("stage {}: interaction {}/{budget}", k + 1, prev_budget + n),
-                    )
-                }
-            },
-        )?;
-        bar.inc(1);
-        let (rate, draws) = unlabelled_rate(&pool.positives(), &net, 2000, args.seed)?;
-        let (pool_positives, pool_backgrounds) = pool.sizes();
         let dir = models.join(format!("v{}-{budget}", k + 1));
-        let (steps, secs) = if pool_positives == 0 {
-            // Nothing to train on yet: the version carries over unchanged.
-            crate::progress::println(
-                &bar,
-                format!(
-                    "stage {}: no positive label in {budget} interactions; the model stays",
-                    k + 1
-                ),
-            );
-            copy_dir(&prev, &dir)?;
-            (0, 0.0)
+        if k < stages.len() {
+            // Finished by an earlier invocation.
+            if !dir.is_dir() {
+                anyhow::bail!(
+                    "--resume: stage {} is finished in curve.json but its model {} is missing",
+                    k + 1,
+                    dir.display()
+                );
+            }
+            bar.inc(2);
         } else {
-            let steps = stage_steps(&args, new);
-            let secs = train_from(
-                &net,
-                &prev,
-                pool_set(&pool),
-                &dir,
+            let acted_on = prev
+                .file_name()
+                .map_or(String::new(), |f| f.to_string_lossy().into_owned());
+            let stats = match pending.take() {
+                Some(stats) => stats,
+                None => {
+                    let stats = collect(
+                        Some(&prev),
+                        new,
+                        args.seed * 100 + k as u64,
+                        &opts,
+                        &pool,
+                        &|n| {
+                            if n % 50 == 0 {
+                                crate::progress::say(
+                                    &bar,
+                                    format!(
+                                        "stage {}: interaction {}/{budget}",
+                                        k + 1,
+                                        prev_budget + n
+                                    ),
+                                )
+                            }
+                        },
+                    )?;
+                    crate::progress::say(&bar, format!("stage {}: saving the pool", k + 1));
+                    std::fs::create_dir_all(checkpoint.parent().expect("a file in a folder"))?;
+                    let cp = Checkpoint {
+                        collected: k + 1,
+                        stats,
+                    };
+                    crate::harness::pool_file::save(&pool, &cp, &checkpoint)?;
+                    cp.stats
+                }
+            };
+            bar.inc(1);
+            let (rate, draws) = unlabelled_rate(&pool.positives(), &net, 2000, args.seed)?;
+            let (pool_positives, pool_backgrounds) = pool.sizes();
+            let steps = if pool_positives == 0 {
+                // Nothing to train on yet: the version carries over unchanged.
+                crate::progress::println(
+                    &bar,
+                    format!(
+                        "stage {}: no positive label in {budget} interactions; the model stays",
+                        k + 1
+                    ),
+                );
+                copy_dir(&prev, &dir)?;
+                0
+            } else {
+                stage_steps(&args, new)
+            };
+            let secs = if steps == 0 {
+                0.0
+            } else {
+                train_from(
+                    &net,
+                    &prev,
+                    pool_set(&pool),
+                    &dir,
+                    steps,
+                    &args.loss,
+                    args.seed,
+                    args.background_fraction,
+                    &bar,
+                    &format!("stage {}: training on {budget} interactions", k + 1),
+                )?
+            };
+            crate::progress::say(&bar, format!("stage {}: evaluating", k + 1));
+            let (test, val) = scores(&ev, &dir)?;
+            points.push(Point {
+                chain: "active".into(),
+                budget,
+                steps: steps_so_far + steps,
+                seed: args.seed,
+                test,
+                val,
+                train_seconds: secs,
+            });
+            stages.push(Stage {
+                budget,
+                acted_on,
+                stats,
+                pool_positives,
+                pool_backgrounds,
+                offered: pool.seen(),
+                unlabelled_rate: rate,
+                unlabelled_draws: draws,
                 steps,
-                &args.loss,
-                args.seed,
-                args.background_fraction,
-                &bar,
-                &format!("stage {}: training on {budget} interactions", k + 1),
-            )?;
-            (steps, secs)
-        };
+            });
+            write(&stages, &points)?;
+            bar.inc(1);
+        }
+        let steps = stages[k].steps;
         steps_so_far += steps;
-        crate::progress::say(&bar, format!("stage {}: evaluating", k + 1));
-        let (test, val) = scores(&ev, &dir)?;
-        points.push(Point {
-            chain: "active".into(),
-            budget,
-            steps: steps_so_far,
-            seed: args.seed,
-            test,
-            val,
-            train_seconds: secs,
-        });
-        stages.push(Stage {
-            budget,
-            acted_on,
-            stats,
-            pool_positives,
-            pool_backgrounds,
-            offered: pool.seen(),
-            unlabelled_rate: rate,
-            unlabelled_draws: draws,
-            steps,
-        });
-        bar.inc(1);
-        if !args.no_strong {
+        let out_s = models.join(format!("strong-{budget}"));
+        // The strong chain's stage, unless it is off or an earlier invocation scored it.
+        let strong_done = has(&points, "strong", budget, args.seed) && out_s.is_dir();
+        if !args.no_strong && !strong_done {
             let n = (budget as usize).min(args.max_images);
             crate::progress::say(
                 &bar,
@@ -526,12 +759,11 @@ pub fn run(args: CurveArgs) -> anyhow::Result<()> {
             )?;
             let data: Arc<dyn Dataset> = Arc::new(TrainSet::from_coco(&dir_s)?);
             let _ = std::fs::remove_dir_all(&dir_s);
-            let out = models.join(format!("strong-{budget}"));
             let secs = train_from(
                 &net,
                 &prev_strong,
                 data,
-                &out,
+                &out_s,
                 steps,
                 "ce",
                 args.seed,
@@ -539,7 +771,8 @@ pub fn run(args: CurveArgs) -> anyhow::Result<()> {
                 &bar,
                 &format!("stage {}: strong supervision on {n} scenes", k + 1),
             )?;
-            let (test, val) = scores(&ev, &out)?;
+            let (test, val) = scores(&ev, &out_s)?;
+            points.retain(|p| !(p.chain == "strong" && p.budget == budget));
             points.push(Point {
                 chain: "strong".into(),
                 budget,
@@ -549,13 +782,17 @@ pub fn run(args: CurveArgs) -> anyhow::Result<()> {
                 val,
                 train_seconds: secs,
             });
-            prev_strong = out;
+            write(&stages, &points)?;
             bar.inc(1);
+        } else if !args.no_strong {
+            bar.inc(1);
+        }
+        if !args.no_strong {
+            prev_strong = out_s;
         }
         parent_of_last = prev.clone();
         prev = dir;
         prev_budget = budget;
-        write(&stages, &points)?;
     }
 
     // 4a. CE vs RSL at the largest budget: the last stage retrained from its parent.
@@ -587,6 +824,12 @@ pub fn run(args: CurveArgs) -> anyhow::Result<()> {
     };
     for &seed in seeds {
         for &(name, loss, fraction) in &variants {
+            let chain = format!("loss-{name}");
+            if has(&points, &chain, last, seed) {
+                // Scored by an earlier invocation.
+                bar.inc(1);
+                continue;
+            }
             if let Some(p) = chain_last.as_ref().filter(|_| {
                 loss == args.loss && seed == args.seed && fraction == args.background_fraction
             }) {
@@ -594,10 +837,7 @@ pub fn run(args: CurveArgs) -> anyhow::Result<()> {
                     &bar,
                     format!("{name} seed {seed} at {last}: the active chain's last stage"),
                 );
-                points.push(Point {
-                    chain: format!("loss-{name}"),
-                    ..p.clone()
-                });
+                points.push(Point { chain, ..p.clone() });
                 bar.inc(1);
                 write(&stages, &points)?;
                 continue;
@@ -617,7 +857,7 @@ pub fn run(args: CurveArgs) -> anyhow::Result<()> {
             )?;
             let (test, val) = scores(&ev, &out)?;
             points.push(Point {
-                chain: format!("loss-{name}"),
+                chain,
                 budget: last,
                 steps: steps_so_far,
                 seed,
@@ -633,7 +873,7 @@ pub fn run(args: CurveArgs) -> anyhow::Result<()> {
     drop(pool);
 
     // 4b. Passive pairs at an equal budget, from the same start with the same steps.
-    if args.passive_budget != 0 {
+    if args.passive_budget != 0 && !has(&points, "passive-pairs", args.passive_budget, args.seed) {
         let b = args.passive_budget;
         let steps: usize = stages
             .iter()
@@ -678,16 +918,27 @@ pub fn run(args: CurveArgs) -> anyhow::Result<()> {
             val,
             train_seconds: secs,
         });
-        bar.inc(1);
     }
+    bar.inc(u64::from(args.passive_budget != 0));
     bar.finish_and_clear();
     let report = write(&stages, &points)?;
     eprintln!("{}", markdown(&report));
     eprintln!(
-        "curve finished in {:.0} s: {}",
+        "curve finished in {:.0} s{}: {}",
         report.seconds,
+        if report.invocations > 1 {
+            format!(" over {} invocations", report.invocations)
+        } else {
+            String::new()
+        },
         args.out.join("curve.md").display()
     );
+    if checkpoint.exists() {
+        eprintln!(
+            "the pool's checkpoint {} lets --resume add --loss-seeds; delete it when done",
+            checkpoint.display()
+        );
+    }
     Ok(())
 }
 
@@ -809,30 +1060,24 @@ pub fn markdown(r: &CurveReport) -> String {
 fn write_outputs(
     args: &CurveArgs,
     started: Instant,
+    (prior_seconds, prior_invocations): (f64, u32),
     stages: &[Stage],
     points: &[Point],
 ) -> anyhow::Result<CurveReport> {
     let report = CurveReport {
-        args: serde_json::json!({
-            "budgets": args.budgets, "seed": args.seed, "loss": args.loss,
-            "steps_per_interaction": args.steps_per_interaction, "min_steps": args.min_steps,
-            "max_images": args.max_images, "max_backgrounds": args.max_backgrounds,
-            "background_fraction": args.background_fraction, "workers": args.workers,
-            "policy_scales": args.policy_scales, "policy_windows": args.policy_windows, "background_interval": args.background_interval, "object_interval": args.object_interval, "passive": args.passive, "passive_object_interval": args.passive_object_interval,
-            "passive_steps": args.passive_steps, "test_images": args.test_images,
-            "val_images": args.val_images, "strong": !args.no_strong,
-            "loss_seeds": args.loss_seeds, "ablate_windows": args.ablate_windows, "passive_budget": args.passive_budget,
-            "preset": args.preset, "label_config": args.label_config,
-        }),
+        args: args_json(args),
         machine: crate::demo::machine(),
-        seconds: started.elapsed().as_secs_f64(),
+        seconds: prior_seconds + started.elapsed().as_secs_f64(),
+        invocations: prior_invocations + 1,
         stages: stages.to_vec(),
         points: points.to_vec(),
     };
-    std::fs::write(
-        args.out.join("curve.json"),
-        serde_json::to_vec_pretty(&report)?,
-    )?;
+    // Written beside and renamed over, so that a stop while writing leaves the last one.
+    let json = args.out.join("curve.json");
+    let tmp = json.with_extension("json.partial");
+    std::fs::write(&tmp, serde_json::to_vec_pretty(&report)?)
+        .with_context(|| format!("writing {}", tmp.display()))?;
+    std::fs::rename(&tmp, &json).with_context(|| format!("renaming to {}", json.display()))?;
     std::fs::write(args.out.join("curve.md"), markdown(&report))?;
     // AP vs log10(interactions); the pretrained start is drawn at log10(budget 1) = 0.
     let x = |b: u64| (b.max(1) as f64).log10();

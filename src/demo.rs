@@ -25,7 +25,7 @@ use commonfate_sim::WorldConfig;
 use commonfate_sim::dataset::{DatasetSpec, Preset, write_dataset};
 use commonfate_sim::passive::{PassiveSpec, record_passive};
 use indicatif::{MultiProgress, ProgressBar, ProgressStyle};
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 use crate::report;
 
@@ -139,7 +139,7 @@ pub struct VersionPoint {
 }
 
 /// Scores on one split.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct SplitScore {
     /// AP@0.3 (COCO 101-point).
     pub ap30: f64,

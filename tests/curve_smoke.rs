@@ -1,7 +1,7 @@
 //! `bench curve` end to end on tiny settings through the real binary: passive pretraining,
 //! two stages of the active loop through the fast collection path, the strong chain, CE vs
 //! RSL at the last budget (RSL at the chain's seed being its last stage), passive pairs,
-//! bottom-up, and the report files.
+//! bottom-up, and the report files; and a stopped run going on with `--resume`.
 
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
@@ -82,4 +82,169 @@ fn tiny_curve_finishes_and_writes_its_tables() {
     for file in ["curve.md", "curve-ap30.png", "curve-ap50.png"] {
         assert!(out.join(file).is_file(), "{file} missing");
     }
+}
+
+/// Runs `commonfate bench curve ARGS --out OUT` to its end (at most 400 s): its status and
+/// standard error.
+fn curve(args: &[&str], out: &std::path::Path) -> (std::process::ExitStatus, String) {
+    let mut child = Command::new(env!("CARGO_BIN_EXE_commonfate"))
+        .args(["bench", "curve"])
+        .args(args)
+        .arg("--out")
+        .arg(out)
+        .env("NO_COLOR", "1")
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("spawn commonfate bench curve");
+    let reader = {
+        let mut e = child.stderr.take().expect("piped");
+        std::thread::spawn(move || {
+            use std::io::Read;
+            let mut s = String::new();
+            let _ = e.read_to_string(&mut s);
+            s
+        })
+    };
+    let started = Instant::now();
+    let status = loop {
+        if let Some(status) = child.try_wait().unwrap() {
+            break status;
+        }
+        if started.elapsed() > Duration::from_secs(400) {
+            let _ = child.kill();
+            panic!("the tiny curve did not finish in 400 s");
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    };
+    (status, reader.join().unwrap())
+}
+
+fn json(path: &std::path::Path) -> serde_json::Value {
+    serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
+}
+
+fn copy_tree(from: &std::path::Path, to: &std::path::Path) {
+    std::fs::create_dir_all(to).unwrap();
+    for e in std::fs::read_dir(from).unwrap() {
+        let e = e.unwrap();
+        if e.file_type().unwrap().is_dir() {
+            copy_tree(&e.path(), &to.join(e.file_name()));
+        } else {
+            std::fs::copy(e.path(), to.join(e.file_name())).unwrap();
+        }
+    }
+}
+
+/// A run stopped after its second stage's collection (the pool saved, the stage not trained)
+/// goes on with `--resume` without collecting again and trains the same network an
+/// uninterrupted run trains; a finished run takes more --loss-seeds; other arguments are
+/// refused with nothing changed.
+#[test]
+fn a_stopped_curve_resumes_where_it_stopped() {
+    let dir = tempfile::tempdir().unwrap();
+    let (a, b) = (dir.path().join("a"), dir.path().join("b"));
+    let args = [
+        "--budgets",
+        "12,24",
+        "--preset",
+        "tiny",
+        "--passive",
+        "6",
+        "--passive-steps",
+        "2",
+        "--min-steps",
+        "3",
+        "--steps-per-interaction",
+        "0.1",
+        "--no-strong",
+        "--passive-budget",
+        "0",
+        "--test-images",
+        "2",
+        "--val-images",
+        "2",
+        "--max-images",
+        "20",
+        "--max-backgrounds",
+        "20",
+    ];
+    let with = |extra: &[&'static str]| -> Vec<&str> {
+        args.iter().copied().chain(extra.iter().copied()).collect()
+    };
+    let (status, err) = curve(&with(&["--loss-seeds"]), &a);
+    assert!(status.success(), "{err}");
+    let full = json(&a.join("curve.json"));
+    assert_eq!(full["invocations"], 1);
+    assert!(a.join("checkpoint/pool.cbor").is_file());
+
+    // The same run as it stands when stopped during stage 2's training: curve.json holds
+    // stage 1, the pool file both stages' interactions.
+    copy_tree(&a, &b);
+    let mut cut = full.clone();
+    cut["stages"].as_array_mut().unwrap().truncate(1);
+    cut["points"]
+        .as_array_mut()
+        .unwrap()
+        .retain(|p| p["budget"].as_u64().unwrap() <= 12);
+    std::fs::write(b.join("curve.json"), cut.to_string()).unwrap();
+    std::fs::remove_dir_all(b.join("models/v2-24")).unwrap();
+
+    let (status, err) = curve(&with(&["--loss-seeds", "--resume"]), &b);
+    assert!(status.success(), "{err}");
+    assert!(err.contains("1 of 2 stages finished"), "{err}");
+    let resumed = json(&b.join("curve.json"));
+    assert_eq!(resumed["invocations"], 2);
+    assert_eq!(
+        resumed["stages"][1]["stats"], full["stages"][1]["stats"],
+        "stage 2's collection is the saved one, not a new one"
+    );
+    for f in ["trunk.onnx", "mask.onnx"] {
+        assert!(
+            std::fs::read(a.join("models/v2-24").join(f)).unwrap()
+                == std::fs::read(b.join("models/v2-24").join(f)).unwrap(),
+            "v2-24/{f} differs from the uninterrupted run's"
+        );
+    }
+    let key = |r: &serde_json::Value| -> Vec<String> {
+        let mut v: Vec<String> = r["points"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|p| format!("{} {} {} {}", p["chain"], p["budget"], p["seed"], p["test"]))
+            .collect();
+        v.sort();
+        v
+    };
+    assert_eq!(key(&resumed), key(&full));
+
+    // A finished run takes a CE vs RSL seed more, and only that runs.
+    let (status, err) = curve(&with(&["--loss-seeds", "2", "--resume"]), &b);
+    assert!(status.success(), "{err}");
+    let more = json(&b.join("curve.json"));
+    let points = more["points"].as_array().unwrap();
+    for chain in ["loss-ce", "loss-rsl"] {
+        let p: Vec<_> = points.iter().filter(|p| p["chain"] == chain).collect();
+        assert_eq!(p.len(), 1, "{chain}: {more}");
+        assert_eq!(p[0]["seed"], 2);
+        assert_eq!(p[0]["budget"], 24);
+    }
+    assert_eq!(more["stages"], resumed["stages"]);
+    assert_eq!(
+        points.len(),
+        resumed["points"].as_array().unwrap().len() + 2
+    );
+
+    // Other arguments: refused, nothing written.
+    let before = std::fs::read(b.join("curve.json")).unwrap();
+    let mut changed = with(&["--loss-seeds", "--resume"]);
+    let i = changed.iter().position(|a| *a == "--min-steps").unwrap();
+    changed[i + 1] = "4";
+    let (status, err) = curve(&changed, &b);
+    assert!(!status.success());
+    assert!(err.contains("min_steps: 3 before, 4 now"), "{err}");
+    assert_eq!(std::fs::read(b.join("curve.json")).unwrap(), before);
+    let (status, err) = curve(&with(&["--resume"]), &dir.path().join("none"));
+    assert!(!status.success());
+    assert!(err.contains("a curve run?"), "{err}");
 }

@@ -35,7 +35,7 @@ use commonfate_worker::policy::{self, PickSource, PolicyConfig};
 use commonfate_worker::robot::{Robot, SimRobot};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 use super::sample::{Sample, lock};
 
@@ -76,7 +76,7 @@ impl Default for CollectOptions {
 }
 
 /// One camera's tally against the sim's truth.
-#[derive(Debug, Clone, Default, Serialize)]
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
 pub struct CameraStats {
     /// Interactions in which the sim carried an object (grasped) — what a pick label should
     /// find.
@@ -129,7 +129,7 @@ impl CameraStats {
 }
 
 /// A collection's statistics.
-#[derive(Debug, Clone, Default, Serialize)]
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
 pub struct CollectStats {
     /// Interactions done.
     pub interactions: u64,
@@ -235,6 +235,26 @@ impl Pool {
     /// Positives and background windows offered so far (kept or not).
     pub fn seen(&self) -> (u64, u64) {
         (lock(&self.positives).seen(), lock(&self.backgrounds).seen())
+    }
+
+    /// Calls `f` with the two samples (a checkpoint reads them, [`super::pool_file`]).
+    pub fn with_samples<R>(
+        &self,
+        f: impl FnOnce(&Sample<Arc<Positive>>, &Sample<Arc<TrainImage>>) -> R,
+    ) -> R {
+        let (p, b) = (lock(&self.positives), lock(&self.backgrounds));
+        f(&p, &b)
+    }
+
+    /// The pool of two samples (a checkpoint's, restored).
+    pub fn from_samples(
+        positives: Sample<Arc<Positive>>,
+        backgrounds: Sample<Arc<TrainImage>>,
+    ) -> Self {
+        Pool {
+            positives: Mutex::new(positives),
+            backgrounds: Mutex::new(backgrounds),
+        }
     }
 }
 

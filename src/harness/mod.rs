@@ -6,6 +6,7 @@
 //! curve`).
 
 pub mod collect;
+pub mod pool_file;
 pub mod sample;
 
 use std::path::PathBuf;

@@ -59,6 +59,11 @@ impl<T> Sample<T> {
         self.seen
     }
 
+    /// Most items it keeps.
+    pub fn cap(&self) -> usize {
+        self.cap
+    }
+
     /// Items kept.
     pub fn len(&self) -> usize {
         self.heap.len()
@@ -106,6 +111,37 @@ impl<T> Sample<T> {
         let mut kept: Vec<&Keyed<T>> = self.heap.iter().collect();
         kept.sort_unstable_by_key(|k| k.key);
         kept.into_iter().map(|k| &k.item).collect()
+    }
+
+    /// The kept items with their keys, in the order of the keys (what a checkpoint saves).
+    pub fn keyed(&self) -> Vec<(u64, &T)> {
+        let mut kept: Vec<(u64, &T)> = self.heap.iter().map(|k| (k.key, &k.item)).collect();
+        kept.sort_unstable_by_key(|&(key, _)| key);
+        kept
+    }
+
+    /// The sample that [`Sample::keyed`] and [`Sample::seen`] described: `items` kept under
+    /// their keys, `seen` offered in all. Fails when `items` holds more than `cap` items or
+    /// more than `seen`, or a key twice, since no run of offers leaves such a sample.
+    pub fn restore(cap: usize, seen: u64, items: Vec<(u64, T)>) -> Result<Self, String> {
+        if items.len() > cap || items.len() as u64 > seen {
+            return Err(format!(
+                "{} items kept by a sample of capacity {cap} that saw {seen}",
+                items.len()
+            ));
+        }
+        let n = items.len();
+        let heap: BinaryHeap<Keyed<T>> = items
+            .into_iter()
+            .map(|(key, item)| Keyed { key, item })
+            .collect();
+        let mut keys: Vec<u64> = heap.iter().map(|k| k.key).collect();
+        keys.sort_unstable();
+        keys.dedup();
+        if keys.len() != n {
+            return Err("a sampling key occurs twice".into());
+        }
+        Ok(Sample { heap, cap, seen })
     }
 }
 
@@ -166,6 +202,29 @@ mod tests {
         assert_eq!(s.len(), 70);
         let kept: Vec<u32> = s.items().into_iter().copied().collect();
         assert_eq!(kept, (0..70).rev().collect::<Vec<_>>());
+    }
+
+    /// A restored sample goes on as the original does: the same items kept after more
+    /// offers, the same count seen.
+    #[test]
+    fn a_restored_sample_continues_like_the_original() {
+        let mut rng = ChaCha8Rng::seed_from_u64(9);
+        let offers: Vec<u64> = (0..500).map(|_| rng.random()).collect();
+        let mut a: Sample<u64> = Sample::new(50);
+        for &k in &offers[..200] {
+            a.offer(k, || k);
+        }
+        let saved: Vec<(u64, u64)> = a.keyed().into_iter().map(|(k, &v)| (k, v)).collect();
+        let mut b = Sample::restore(50, a.seen(), saved).unwrap();
+        for &k in &offers[200..] {
+            a.offer(k, || k);
+            b.offer(k, || k);
+        }
+        assert_eq!(a.seen(), b.seen());
+        assert_eq!(a.items(), b.items());
+        assert!(Sample::restore(1, 5, vec![(1, 1u8), (2, 2)]).is_err());
+        assert!(Sample::restore(5, 1, vec![(1, 1u8), (2, 2)]).is_err());
+        assert!(Sample::restore(5, 5, vec![(1, 1u8), (1, 2)]).is_err());
     }
 
     /// An item whose key is not among the smallest is never built, and a full sample keeps
