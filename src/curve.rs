@@ -742,52 +742,49 @@ pub fn run(args: CurveArgs) -> anyhow::Result<()> {
         steps_so_far += steps;
         let out_s = models.join(format!("strong-{budget}"));
         // The strong chain's stage, unless it is off or an earlier invocation scored it.
-        let strong_done = has(&points, "strong", budget, args.seed) && out_s.is_dir();
-        if !args.no_strong && !strong_done {
-            let n = (budget as usize).min(args.max_images);
-            crate::progress::say(
-                &bar,
-                format!("stage {}: rendering {n} labelled scenes", k + 1),
-            );
-            let dir_s = sets.join("strong");
-            write_dataset(
-                &DatasetSpec::new(Split::Train, Split::Train, n, args.seed * 100 + k as u64),
-                &dir_s,
-                false,
-                2,
-                &|| {},
-            )?;
-            let data: Arc<dyn Dataset> = Arc::new(TrainSet::from_coco(&dir_s)?);
-            let _ = std::fs::remove_dir_all(&dir_s);
-            let secs = train_from(
-                &net,
-                &prev_strong,
-                data,
-                &out_s,
-                steps,
-                "ce",
-                args.seed,
-                args.background_fraction,
-                &bar,
-                &format!("stage {}: strong supervision on {n} scenes", k + 1),
-            )?;
-            let (test, val) = scores(&ev, &out_s)?;
-            points.retain(|p| !(p.chain == "strong" && p.budget == budget));
-            points.push(Point {
-                chain: "strong".into(),
-                budget,
-                steps: steps_so_far,
-                seed: args.seed,
-                test,
-                val,
-                train_seconds: secs,
-            });
-            write(&stages, &points)?;
-            bar.inc(1);
-        } else if !args.no_strong {
-            bar.inc(1);
-        }
         if !args.no_strong {
+            if !(has(&points, "strong", budget, args.seed) && out_s.is_dir()) {
+                let n = (budget as usize).min(args.max_images);
+                crate::progress::say(
+                    &bar,
+                    format!("stage {}: rendering {n} labelled scenes", k + 1),
+                );
+                let dir_s = sets.join("strong");
+                write_dataset(
+                    &DatasetSpec::new(Split::Train, Split::Train, n, args.seed * 100 + k as u64),
+                    &dir_s,
+                    false,
+                    2,
+                    &|| {},
+                )?;
+                let data: Arc<dyn Dataset> = Arc::new(TrainSet::from_coco(&dir_s)?);
+                let _ = std::fs::remove_dir_all(&dir_s);
+                let secs = train_from(
+                    &net,
+                    &prev_strong,
+                    data,
+                    &out_s,
+                    steps,
+                    "ce",
+                    args.seed,
+                    args.background_fraction,
+                    &bar,
+                    &format!("stage {}: strong supervision on {n} scenes", k + 1),
+                )?;
+                let (test, val) = scores(&ev, &out_s)?;
+                points.retain(|p| !(p.chain == "strong" && p.budget == budget));
+                points.push(Point {
+                    chain: "strong".into(),
+                    budget,
+                    steps: steps_so_far,
+                    seed: args.seed,
+                    test,
+                    val,
+                    train_seconds: secs,
+                });
+                write(&stages, &points)?;
+            }
+            bar.inc(1);
             prev_strong = out_s;
         }
         parent_of_last = prev.clone();

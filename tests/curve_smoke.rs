@@ -10,45 +10,37 @@ use std::time::{Duration, Instant};
 fn tiny_curve_finishes_and_writes_its_tables() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("curve");
-    let mut child = Command::new(env!("CARGO_BIN_EXE_commonfate"))
-        .args(["bench", "curve", "--budgets", "12,24", "--preset", "tiny"])
-        .args(["--passive", "6", "--passive-steps", "2", "--min-steps", "2"])
-        .args(["--steps-per-interaction", "0.1", "--loss-seeds", "1"])
-        .args([
+    let (status, err) = curve(
+        &[
+            "--budgets",
+            "12,24",
+            "--preset",
+            "tiny",
+            "--passive",
+            "6",
+            "--passive-steps",
+            "2",
+            "--min-steps",
+            "2",
+            "--steps-per-interaction",
+            "0.1",
+            "--loss-seeds",
+            "1",
             "--passive-budget",
             "12",
             "--test-images",
             "2",
             "--val-images",
             "2",
-        ])
-        .args(["--max-images", "20", "--max-backgrounds", "20"])
-        .arg("--out")
-        .arg(&out)
-        .env("NO_COLOR", "1")
-        .stdout(Stdio::null())
-        .stderr(Stdio::piped())
-        .spawn()
-        .expect("spawn commonfate bench curve");
-    let started = Instant::now();
-    let status = loop {
-        if let Some(status) = child.try_wait().unwrap() {
-            break status;
-        }
-        if started.elapsed() > Duration::from_secs(400) {
-            let _ = child.kill();
-            panic!("the tiny curve did not finish in 400 s");
-        }
-        std::thread::sleep(Duration::from_millis(200));
-    };
-    let mut err = String::new();
-    if let Some(mut e) = child.stderr.take() {
-        use std::io::Read;
-        let _ = e.read_to_string(&mut err);
-    }
+            "--max-images",
+            "20",
+            "--max-backgrounds",
+            "20",
+        ],
+        &out,
+    );
     assert!(status.success(), "curve exited with {status}: {err}");
-    let report: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(out.join("curve.json")).unwrap()).unwrap();
+    let report = json(&out.join("curve.json"));
     let points = report["points"].as_array().expect("points");
     let chains = |c: &str| points.iter().filter(|p| p["chain"] == c).count();
     // v0 + two stages; the strong chain beside it; one seed × two losses; passive pairs.
