@@ -312,6 +312,43 @@ fn pool_set(pool: &Pool) -> Arc<dyn Dataset> {
     ))
 }
 
+/// Folders under `sets` that the run renders from its seeds and reads back: the evaluation
+/// splits, a stage's strongly labelled scenes and the passive pairs.
+const SCRATCH: [&str; 5] = [
+    "test",
+    "val",
+    "strong",
+    "passive-pretrain",
+    "passive-compare",
+];
+
+/// Removes what an invocation left of the [`SCRATCH`] folders, rendered or half-rendered (with
+/// the hidden `.NAME.partial-PID` folders a render writes into before its rename), so that a
+/// resume renders them again.
+fn remove_scratch(sets: &Path) -> anyhow::Result<()> {
+    let Ok(entries) = std::fs::read_dir(sets) else {
+        return Ok(());
+    };
+    for e in entries {
+        let e = e.with_context(|| format!("reading {}", sets.display()))?;
+        let name = e.file_name().to_string_lossy().into_owned();
+        let base = name
+            .strip_prefix('.')
+            .and_then(|n| n.split_once(".partial-"))
+            .map_or(name.as_str(), |(base, _)| base);
+        if SCRATCH.contains(&base) {
+            let d = e.path();
+            let removed = if d.is_dir() {
+                std::fs::remove_dir_all(&d)
+            } else {
+                std::fs::remove_file(&d)
+            };
+            removed.with_context(|| format!("removing {}", d.display()))?;
+        }
+    }
+    Ok(())
+}
+
 /// What the pool's checkpoint saves beside the examples.
 #[derive(Debug, Serialize, Deserialize)]
 struct Checkpoint {
@@ -539,12 +576,7 @@ pub fn run(args: CurveArgs) -> anyhow::Result<()> {
     // and the bottom-up baseline.
     crate::progress::say(&bar, "rendering the test and validation splits");
     if args.resume {
-        for split in ["test", "val"] {
-            let d = sets.join(split);
-            if d.exists() {
-                std::fs::remove_dir_all(&d).with_context(|| format!("removing {}", d.display()))?;
-            }
-        }
+        remove_scratch(&sets)?;
     }
     let ev = Evaluator::prepare(&sets, args.test_images, args.val_images, 1)?;
     bar.inc(1);

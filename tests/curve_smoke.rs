@@ -130,7 +130,8 @@ fn copy_tree(from: &std::path::Path, to: &std::path::Path) {
 
 /// A run stopped after its second stage's collection (the pool saved, the stage not trained)
 /// goes on with `--resume` without collecting again and trains the same network an
-/// uninterrupted run trains; a finished run takes more --loss-seeds; other arguments are
+/// uninterrupted run trains; one stopped while it recorded its passive pairs renders them
+/// again over what it left; a finished run takes more --loss-seeds; other arguments are
 /// refused with nothing changed.
 #[test]
 fn a_stopped_curve_resumes_where_it_stopped() {
@@ -209,6 +210,28 @@ fn a_stopped_curve_resumes_where_it_stopped() {
         v
     };
     assert_eq!(key(&resumed), key(&full));
+
+    // The same run stopped while it recorded its passive pairs: nothing but the bottom-up
+    // point scored, the pairs' folder half-written and a render's hidden folder left behind.
+    let c = dir.path().join("c");
+    copy_tree(&a, &c);
+    let mut cut = full.clone();
+    cut["stages"].as_array_mut().unwrap().clear();
+    cut["points"]
+        .as_array_mut()
+        .unwrap()
+        .retain(|p| p["chain"] == "bottom-up");
+    std::fs::write(c.join("curve.json"), cut.to_string()).unwrap();
+    std::fs::remove_dir_all(c.join("models")).unwrap();
+    std::fs::remove_dir_all(c.join("checkpoint")).unwrap();
+    std::fs::write(c.join("sets/passive-pretrain/half-written.png"), b"").unwrap();
+    std::fs::create_dir_all(c.join("sets/.strong.partial-4000000")).unwrap();
+    let (status, err) = curve(&with(&["--loss-seeds", "--resume"]), &c);
+    assert!(status.success(), "{err}");
+    assert!(err.contains("0 of 2 stages finished"), "{err}");
+    assert_eq!(key(&json(&c.join("curve.json"))), key(&full));
+    assert!(!c.join("sets/passive-pretrain/half-written.png").exists());
+    assert!(!c.join("sets/.strong.partial-4000000").exists());
 
     // A finished run takes a CE vs RSL seed more, and only that runs.
     let (status, err) = curve(&with(&["--loss-seeds", "2", "--resume"]), &b);
