@@ -6,39 +6,46 @@
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
+/// The settings both tests share: two tiny stages, a few passive pairs, two evaluation
+/// images per split, small pools.
+const TINY: &[&str] = &[
+    "--budgets",
+    "12,24",
+    "--preset",
+    "tiny",
+    "--passive",
+    "6",
+    "--passive-steps",
+    "2",
+    "--steps-per-interaction",
+    "0.1",
+    "--test-images",
+    "2",
+    "--val-images",
+    "2",
+    "--max-images",
+    "20",
+    "--max-backgrounds",
+    "20",
+];
+
 #[test]
 fn tiny_curve_finishes_and_writes_its_tables() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("curve");
-    let (status, err) = curve(
-        &[
-            "--budgets",
-            "12,24",
-            "--preset",
-            "tiny",
-            "--passive",
-            "6",
-            "--passive-steps",
-            "2",
+    let args: Vec<&str> = TINY
+        .iter()
+        .copied()
+        .chain([
             "--min-steps",
             "2",
-            "--steps-per-interaction",
-            "0.1",
             "--loss-seeds",
             "1",
             "--passive-budget",
             "12",
-            "--test-images",
-            "2",
-            "--val-images",
-            "2",
-            "--max-images",
-            "20",
-            "--max-backgrounds",
-            "20",
-        ],
-        &out,
-    );
+        ])
+        .collect();
+    let (status, err) = curve(&args, &out);
     assert!(status.success(), "curve exited with {status}: {err}");
     let report = json(&out.join("curve.json"));
     let points = report["points"].as_array().expect("points");
@@ -137,33 +144,9 @@ fn copy_tree(from: &std::path::Path, to: &std::path::Path) {
 fn a_stopped_curve_resumes_where_it_stopped() {
     let dir = tempfile::tempdir().unwrap();
     let (a, b) = (dir.path().join("a"), dir.path().join("b"));
-    let args = [
-        "--budgets",
-        "12,24",
-        "--preset",
-        "tiny",
-        "--passive",
-        "6",
-        "--passive-steps",
-        "2",
-        "--min-steps",
-        "3",
-        "--steps-per-interaction",
-        "0.1",
-        "--no-strong",
-        "--passive-budget",
-        "0",
-        "--test-images",
-        "2",
-        "--val-images",
-        "2",
-        "--max-images",
-        "20",
-        "--max-backgrounds",
-        "20",
-    ];
+    let args = ["--min-steps", "3", "--no-strong", "--passive-budget", "0"];
     let with = |extra: &[&'static str]| -> Vec<&str> {
-        args.iter().copied().chain(extra.iter().copied()).collect()
+        TINY.iter().chain(&args).chain(extra).copied().collect()
     };
     let (status, err) = curve(&with(&["--loss-seeds"]), &a);
     assert!(status.success(), "{err}");
