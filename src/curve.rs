@@ -81,6 +81,11 @@ pub struct CurveArgs {
     /// Share of the score head's negatives drawn from background windows (0 = none).
     #[arg(long, default_value_t = 0.2)]
     pub background_fraction: f64,
+    /// A failed pick on a hypothesis the model scored at least this gives no background
+    /// window (a confident hypothesis that moved nothing is more often a missed grasp on an
+    /// object than background). Unset: every failed pick gives one, as the server labels.
+    #[arg(long)]
+    pub negative_max_score: Option<f64>,
     /// Collector threads (one sim robot and one single-threaded engine each).
     #[arg(long, default_value_t = 2)]
     pub workers: usize,
@@ -358,6 +363,37 @@ struct Checkpoint {
     stats: CollectStats,
 }
 
+/// One line on a stage's collection, printed before its training: rate, pick success,
+/// what the sim did on the hypotheses, the failed-pick windows kept and how many of them lie
+/// on an object, and that share by the hypothesis' score.
+fn collection_line(stage: usize, st: &CollectStats) -> String {
+    let h = &st.hypothesis_picks;
+    let n = h.total().max(1) as f64;
+    let kept: u64 = st.cameras.iter().map(|c| c.backgrounds).sum();
+    let wrong: u64 = st.cameras.iter().map(|c| c.backgrounds_on_object).sum();
+    let bins: Vec<String> = st
+        .failed_by_score
+        .iter()
+        .map(|b| format!("{}:{}", b.windows, b.on_object))
+        .collect();
+    format!(
+        "stage {stage}: collected {} interactions at {:.1}/s; pick success {:.1} %; on a \
+         hypothesis nothing/blocked/slipped/nudged/lifted {:.1}/{:.1}/{:.1}/{:.1}/{:.1} %; \
+         {kept} failed-pick windows kept, {:.1} % on an object; by score tenth \
+         (windows:on object) {}",
+        st.interactions,
+        st.rate(),
+        100.0 * st.pick_success(),
+        100.0 * h.nothing as f64 / n,
+        100.0 * h.blocked as f64 / n,
+        100.0 * h.slipped as f64 / n,
+        100.0 * h.nudged as f64 / n,
+        100.0 * h.grasped as f64 / n,
+        100.0 * wrong as f64 / kept.max(1) as f64,
+        bins.join(" ")
+    )
+}
+
 /// Where the pool's checkpoint is.
 fn checkpoint_path(out: &Path) -> PathBuf {
     out.join("checkpoint").join("pool.cbor")
@@ -377,7 +413,7 @@ fn args_json(args: &CurveArgs) -> serde_json::Value {
         "val_images": args.val_images, "strong": !args.no_strong,
         "loss_seeds": args.loss_seeds, "ablate_windows": args.ablate_windows,
         "passive_budget": args.passive_budget, "preset": args.preset,
-        "label_config": args.label_config,
+        "label_config": args.label_config, "negative_max_score": args.negative_max_score,
     })
 }
 
@@ -408,7 +444,13 @@ fn load_resumed(args: &CurveArgs) -> anyhow::Result<Resumed> {
         .expect("args_json is an object")
         .iter()
         .filter(|(k, v)| {
-            !MAY_CHANGE_ON_RESUME.contains(&k.as_str()) && report.args.get(k.as_str()) != Some(v)
+            // A key an older run did not record was unset (null) then.
+            !MAY_CHANGE_ON_RESUME.contains(&k.as_str())
+                && report
+                    .args
+                    .get(k.as_str())
+                    .unwrap_or(&serde_json::Value::Null)
+                    != *v
         })
         .map(|(k, v)| {
             format!(
@@ -472,6 +514,12 @@ fn check_args(args: &CurveArgs) -> anyhow::Result<()> {
     }
     if !(0.0..=1.0).contains(&args.background_fraction) {
         anyhow::bail!("--background-fraction must be in [0, 1]");
+    }
+    if args
+        .negative_max_score
+        .is_some_and(|t| !(0.0..=1.0).contains(&t))
+    {
+        anyhow::bail!("--negative-max-score must be in [0, 1]");
     }
     if !args.steps_per_interaction.is_finite()
         || args.steps_per_interaction < 0.0
@@ -653,6 +701,7 @@ pub fn run(args: CurveArgs) -> anyhow::Result<()> {
             object_interval: args.object_interval,
             ..WorldConfig::default()
         },
+        negative_max_score: args.negative_max_score,
         ..CollectOptions::default()
     };
     // Every stage's examples are offered to one pool, a uniform sample of all of them that
@@ -712,6 +761,7 @@ pub fn run(args: CurveArgs) -> anyhow::Result<()> {
                     cp.stats
                 }
             };
+            crate::progress::println(&bar, collection_line(k + 1, &stats));
             bar.inc(1);
             let (rate, draws) = unlabelled_rate(&pool.positives(), &net, 2000, args.seed)?;
             let (pool_positives, pool_backgrounds) = pool.sizes();
@@ -996,7 +1046,7 @@ pub fn markdown(r: &CurveReport) -> String {
     }
     let _ = writeln!(
         s,
-        "\n## Collection per stage\n\n| budget | acted on | interactions/s | pick success (camera 0 positive) | sim carried | failed picks' windows (all / kept) | of them on an object (all / kept) | random negatives on an unlabelled object | pool positives / backgrounds (of offered) | steps |\n|---|---|---|---|---|---|---|---|---|---|"
+        "\n## Collection per stage\n\n| budget | acted on | interactions/s | pick success (camera 0 positive) | sim carried | failed picks' windows (all / kept) | of them on an object (all / kept) | dropped as confident (on an object) | random negatives on an unlabelled object | pool positives / backgrounds (of offered) | steps |\n|---|---|---|---|---|---|---|---|---|---|---|"
     );
     for st in &r.stages {
         let bg: u64 = st.stats.cameras.iter().map(|c| c.backgrounds).sum();
@@ -1013,9 +1063,16 @@ pub fn markdown(r: &CurveReport) -> String {
             .iter()
             .map(|c| c.candidates_on_object)
             .sum();
+        let dropped: u64 = st.stats.cameras.iter().map(|c| c.confident_dropped).sum();
+        let dropped_bad: u64 = st
+            .stats
+            .cameras
+            .iter()
+            .map(|c| c.confident_dropped_on_object)
+            .sum();
         let _ = writeln!(
             s,
-            "| {} | {} | {:.1} | {:.1} % | {:.1} % | {all} / {bg} | {:.1} % / {:.1} % | {:.1} % ({} draws) | {} / {} (of {} / {}) | {} |",
+            "| {} | {} | {:.1} | {:.1} % | {:.1} % | {all} / {bg} | {:.1} % / {:.1} % | {dropped} ({:.1} %) | {:.1} % ({} draws) | {} / {} (of {} / {}) | {} |",
             st.budget,
             st.acted_on,
             st.stats.rate(),
@@ -1023,6 +1080,7 @@ pub fn markdown(r: &CurveReport) -> String {
             100.0 * st.stats.carried as f64 / st.stats.interactions.max(1) as f64,
             100.0 * all_bad as f64 / all.max(1) as f64,
             100.0 * bad as f64 / bg.max(1) as f64,
+            100.0 * dropped_bad as f64 / dropped.max(1) as f64,
             100.0 * st.unlabelled_rate,
             st.unlabelled_draws,
             st.pool_positives,
@@ -1030,6 +1088,67 @@ pub fn markdown(r: &CurveReport) -> String {
             st.offered.0,
             st.offered.1,
             st.steps
+        );
+    }
+    let _ = writeln!(
+        s,
+        "\n## What the sim did in the picks per stage\n\nPicks on a hypothesis, then exploratory ones: the jaws closed on nothing; a miss that moved nothing because a jaw came down on material or it was too thin (blocked); a miss although the jaws closed on it (slipped); a miss that nudged it; an object lifted.\n\n| budget | on a hypothesis: nothing / blocked / slipped / nudged / lifted | exploratory: nothing / blocked / slipped / nudged / lifted |\n|---|---|---|"
+    );
+    let modes = |m: &crate::harness::collect::PickModes| {
+        let n = m.total().max(1) as f64;
+        format!(
+            "{:.1} / {:.1} / {:.1} / {:.1} / {:.1} % of {}",
+            100.0 * m.nothing as f64 / n,
+            100.0 * m.blocked as f64 / n,
+            100.0 * m.slipped as f64 / n,
+            100.0 * m.nudged as f64 / n,
+            100.0 * m.grasped as f64 / n,
+            m.total()
+        )
+    };
+    for st in &r.stages {
+        let _ = writeln!(
+            s,
+            "| {} | {} | {} |",
+            st.budget,
+            modes(&st.stats.hypothesis_picks),
+            modes(&st.stats.explore_picks)
+        );
+    }
+    let bins = crate::harness::collect::SCORE_BINS;
+    let _ = writeln!(
+        s,
+        "\n## Failed-pick windows by the acted-on hypothesis' score\n\nOn the segmented camera, as the labeler gives them (before --negative-max-score drops the confident ones); each cell: windows (share on an object).\n\n| budget |{}\n|---|{}",
+        (0..bins)
+            .map(|b| format!(
+                " {:.1}–{:.1} |",
+                b as f64 / bins as f64,
+                (b + 1) as f64 / bins as f64
+            ))
+            .collect::<String>(),
+        "---|".repeat(bins)
+    );
+    for st in &r.stages {
+        if st.stats.failed_by_score.is_empty() {
+            continue;
+        }
+        let _ = writeln!(
+            s,
+            "| {} |{}",
+            st.budget,
+            st.stats
+                .failed_by_score
+                .iter()
+                .map(|b| if b.windows == 0 {
+                    " – |".to_string()
+                } else {
+                    format!(
+                        " {} ({:.0} %) |",
+                        b.windows,
+                        100.0 * b.on_object as f64 / b.windows as f64
+                    )
+                })
+                .collect::<String>()
         );
     }
     let _ = writeln!(

@@ -43,6 +43,9 @@ fn tiny_curve_finishes_and_writes_its_tables() {
             "1",
             "--passive-budget",
             "12",
+            // Every failed pick on a hypothesis is confident enough to give no window.
+            "--negative-max-score",
+            "0",
         ])
         .collect();
     let (status, err) = curve(&args, &out);
@@ -78,6 +81,40 @@ fn tiny_curve_finishes_and_writes_its_tables() {
         stages[1]["acted_on"], "v1-12",
         "stage 2 acts on stage 1's version"
     );
+    // --negative-max-score 0 drops the window of every failed pick on a hypothesis: on the
+    // segmented camera (0) exactly the windows the labeler gave by score, none of them kept
+    // unless an exploratory pick gave it.
+    let n = |v: &serde_json::Value| v.as_u64().expect("a count");
+    let (mut dropped, mut by_score, mut kept, mut explored) = (0, 0, 0, 0);
+    for st in stages {
+        let s = &st["stats"];
+        let cam0 = &s["cameras"][0];
+        dropped += n(&cam0["confident_dropped"]);
+        kept += n(&cam0["backgrounds"]);
+        by_score += s["failed_by_score"]
+            .as_array()
+            .expect("score bins")
+            .iter()
+            .map(|b| n(&b["windows"]))
+            .sum::<u64>();
+        let e = &s["explore_picks"];
+        explored += n(&e["nothing"]) + n(&e["blocked"]) + n(&e["slipped"]);
+        let h = &s["hypothesis_picks"];
+        let modes: u64 = ["nothing", "blocked", "slipped", "nudged", "grasped"]
+            .iter()
+            .map(|k| n(&h[*k]))
+            .sum();
+        assert_eq!(modes, n(&s["on_hypothesis"]), "every pick's mode: {s}");
+    }
+    assert!(dropped > 0, "failed picks on hypotheses: {report}");
+    assert_eq!(dropped, by_score, "{report}");
+    assert!(kept <= explored, "only exploratory windows kept: {report}");
+    let md = std::fs::read_to_string(out.join("curve.md")).unwrap();
+    assert!(
+        md.contains("What the sim did in the picks per stage"),
+        "{md}"
+    );
+    assert!(md.contains("by the acted-on hypothesis' score"), "{md}");
     for file in ["curve.md", "curve-ap30.png", "curve-ap50.png"] {
         assert!(out.join(file).is_file(), "{file} missing");
     }

@@ -58,6 +58,9 @@ pub struct CollectOptions {
     pub label: LabelConfig,
     /// The simulated world.
     pub world: WorldConfig,
+    /// A failed pick on a hypothesis scored at least this gives no background window
+    /// (`None`: every failed pick gives one, as the server's labeler does).
+    pub negative_max_score: Option<f64>,
 }
 
 impl Default for CollectOptions {
@@ -71,6 +74,7 @@ impl Default for CollectOptions {
             windows: 150,
             label: LabelConfig::default(),
             world: WorldConfig::default(),
+            negative_max_score: None,
         }
     }
 }
@@ -107,6 +111,13 @@ pub struct CameraStats {
     pub candidates: u64,
     /// Of those, on an object.
     pub candidates_on_object: u64,
+    /// Failed-pick windows not kept because the hypothesis' score was at least
+    /// `negative_max_score`.
+    #[serde(default)]
+    pub confident_dropped: u64,
+    /// Of those, on an object.
+    #[serde(default)]
+    pub confident_dropped_on_object: u64,
 }
 
 impl CameraStats {
@@ -125,7 +136,74 @@ impl CameraStats {
         self.backgrounds_on_object += o.backgrounds_on_object;
         self.candidates += o.candidates;
         self.candidates_on_object += o.candidates_on_object;
+        self.confident_dropped += o.confident_dropped;
+        self.confident_dropped_on_object += o.confident_dropped_on_object;
     }
+}
+
+/// What the sim did in a set of picks (the sim's `sim_outcome` and `sim_quality` tags).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct PickModes {
+    /// The jaws closed on nothing.
+    pub nothing: u64,
+    /// A missed grasp that left the object in place because a jaw came down on material
+    /// (the object too wide at that angle, or a neighbour) or it was too thin to hold.
+    pub blocked: u64,
+    /// A missed grasp that left the object in place although the jaws closed on it (the
+    /// grasp's quality or the sim's random miss).
+    pub slipped: u64,
+    /// A missed grasp that nudged the object.
+    pub nudged: u64,
+    /// An object was lifted (alone or with a neighbour).
+    pub grasped: u64,
+}
+
+impl PickModes {
+    fn count(&mut self, tags: &std::collections::BTreeMap<String, String>) {
+        let quality = tags
+            .get("sim_quality")
+            .and_then(|q| q.parse::<f64>().ok())
+            .unwrap_or(0.0);
+        match tags.get("sim_outcome").map(String::as_str) {
+            Some("nothing") => self.nothing += 1,
+            Some("missed") if quality > 0.0 => self.slipped += 1,
+            Some("missed") => self.blocked += 1,
+            Some("nudged") => self.nudged += 1,
+            Some("grasped" | "grasped_with_neighbour") => self.grasped += 1,
+            _ => {}
+        }
+    }
+
+    fn add(&mut self, o: &PickModes) {
+        self.nothing += o.nothing;
+        self.blocked += o.blocked;
+        self.slipped += o.slipped;
+        self.nudged += o.nudged;
+        self.grasped += o.grasped;
+    }
+
+    /// All picks counted.
+    pub fn total(&self) -> u64 {
+        self.nothing + self.blocked + self.slipped + self.nudged + self.grasped
+    }
+}
+
+/// Bins of the acted-on hypothesis' score (tenths of [0, 1]).
+pub const SCORE_BINS: usize = 10;
+
+/// The failed picks on a hypothesis that give a background window by the labeler's rule,
+/// on the camera that was segmented, by the hypothesis' score.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct ScoreBin {
+    /// Windows kept.
+    pub windows: u64,
+    /// Of them, on an object (the sim knows).
+    pub on_object: u64,
+}
+
+/// The score bin of `score`.
+pub fn score_bin(score: f64) -> usize {
+    ((score.clamp(0.0, 1.0) * SCORE_BINS as f64) as usize).min(SCORE_BINS - 1)
 }
 
 /// A collection's statistics.
@@ -139,6 +217,17 @@ pub struct CollectStats {
     pub carried: u64,
     /// Per camera.
     pub cameras: Vec<CameraStats>,
+    /// What the sim did in the picks on a hypothesis.
+    #[serde(default)]
+    pub hypothesis_picks: PickModes,
+    /// What the sim did in the exploratory picks.
+    #[serde(default)]
+    pub explore_picks: PickModes,
+    /// The failed-pick windows of the labeler's rule on the segmented camera by the
+    /// acted-on hypothesis' score ([`SCORE_BINS`] bins; empty before any), before
+    /// `negative_max_score` drops the confident ones.
+    #[serde(default)]
+    pub failed_by_score: Vec<ScoreBin>,
     /// Wall seconds.
     pub seconds: f64,
     /// Seconds the collector threads spent segmenting (summed over threads).
@@ -176,6 +265,16 @@ impl CollectStats {
         self.capture_seconds += o.capture_seconds;
         self.truth_seconds += o.truth_seconds;
         self.robot_seconds += o.robot_seconds;
+        self.hypothesis_picks.add(&o.hypothesis_picks);
+        self.explore_picks.add(&o.explore_picks);
+        if self.failed_by_score.len() < o.failed_by_score.len() {
+            self.failed_by_score
+                .resize(o.failed_by_score.len(), ScoreBin::default());
+        }
+        for (a, b) in self.failed_by_score.iter_mut().zip(&o.failed_by_score) {
+            a.windows += b.windows;
+            a.on_object += b.on_object;
+        }
         if self.cameras.len() < o.cameras.len() {
             self.cameras.resize(o.cameras.len(), CameraStats::default());
         }
@@ -473,9 +572,13 @@ fn collect_one(
                 hypothesis,
             } => {
                 stats.on_hypothesis += 1;
+                stats.hypothesis_picks.count(&feedback.tags);
                 (Some(model_version), Some(hypothesis))
             }
-            PickSource::Explore => (None, None),
+            PickSource::Explore => {
+                stats.explore_picks.count(&feedback.tags);
+                (None, None)
+            }
         };
         let mut cameras = Vec::with_capacity(opts.cameras);
         for (c, img) in before.iter().enumerate() {
@@ -541,6 +644,12 @@ fn collect_one(
             .collect();
         let all_windows = background_windows(&meta, &untouched);
         let windows = background_windows(&meta, &facts);
+        // A confident hypothesis that moved nothing is more often a missed grasp on an
+        // object than background: with `negative_max_score` its windows are not kept.
+        let confident = match (&meta.hypothesis, opts.negative_max_score) {
+            (Some(h), Some(t)) => h.score >= t,
+            _ => false,
+        };
         stats.label_seconds += t.elapsed().as_secs_f64();
         let t = Instant::now();
         let truth_after: Vec<_> = if examples.iter().any(|ex| ex[1].outcome == Outcome::Positive) {
@@ -642,8 +751,27 @@ fn collect_one(
                 st.candidates_on_object += u64::from(on_object(w));
             }
             if let Some(w) = windows.get(&(c as u32)) {
-                st.backgrounds += 1;
-                st.backgrounds_on_object += u64::from(on_object(w));
+                let wrong = on_object(w);
+                if confident {
+                    st.confident_dropped += 1;
+                    st.confident_dropped_on_object += u64::from(wrong);
+                } else {
+                    st.backgrounds += 1;
+                    st.backgrounds_on_object += u64::from(wrong);
+                }
+                if let Some(h) = &meta.hypothesis
+                    && h.camera.unwrap_or(0) == c as u32
+                {
+                    if stats.failed_by_score.is_empty() {
+                        stats.failed_by_score = vec![ScoreBin::default(); SCORE_BINS];
+                    }
+                    let b = &mut stats.failed_by_score[score_bin(h.score)];
+                    b.windows += 1;
+                    b.on_object += u64::from(wrong);
+                }
+                if confident {
+                    continue;
+                }
                 Sample::offer_shared(&pool.backgrounds, keep_rng.random(), || {
                     Arc::new(TrainImage::background(
                         format!("fast-{k}-{i:07}-c{c}-background"),
@@ -699,5 +827,48 @@ mod tests {
         assert_eq!(set.image(0).name, names(&a).0[0]);
         assert_eq!(set.image(3).name, names(&a).1[0]);
         assert_eq!(set.info().negatives, 2, "one window per background crop");
+        // Without a model every pick explores; the sim's modes account for each of them,
+        // and what it lifted is what it carried.
+        assert_eq!(stats.on_hypothesis, 0);
+        assert_eq!(stats.hypothesis_picks, Default::default());
+        let m = stats.explore_picks;
+        assert_eq!(m.total(), 20, "{m:?}");
+        assert_eq!(m.grasped, stats.carried, "{m:?}");
+        assert!(
+            m.nothing > 0,
+            "20 random picks touch nothing somewhere: {m:?}"
+        );
+        assert!(stats.failed_by_score.is_empty(), "no hypothesis, no score");
+    }
+
+    #[test]
+    fn pick_modes_read_the_sims_tags() {
+        let mut m = super::PickModes::default();
+        let tags = |o: &str, q: Option<&str>| {
+            let mut t = std::collections::BTreeMap::new();
+            t.insert("sim_outcome".to_string(), o.to_string());
+            if let Some(q) = q {
+                t.insert("sim_quality".to_string(), q.to_string());
+            }
+            t
+        };
+        m.count(&tags("nothing", None));
+        m.count(&tags("missed", Some("0.000")));
+        m.count(&tags("missed", Some("0.412")));
+        m.count(&tags("nudged", Some("0.000")));
+        m.count(&tags("grasped", Some("0.9")));
+        m.count(&tags("grasped_with_neighbour", Some("0.8")));
+        m.count(&std::collections::BTreeMap::new());
+        let want = super::PickModes {
+            nothing: 1,
+            blocked: 1,
+            slipped: 1,
+            nudged: 1,
+            grasped: 2,
+        };
+        assert_eq!(m, want);
+        assert_eq!(super::score_bin(0.0), 0);
+        assert_eq!(super::score_bin(0.69), 6);
+        assert_eq!(super::score_bin(1.0), super::SCORE_BINS - 1);
     }
 }

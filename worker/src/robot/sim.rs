@@ -109,6 +109,9 @@ impl Robot for SimRobot {
         tags.insert("sim_outcome".into(), outcome_tag(r.outcome).into());
         if let Some(o) = r.object {
             tags.insert("sim_object".into(), o.to_string());
+            // 0 when a jaw came down on material or the material slipped through the
+            // closed jaws; above 0 when the jaws closed on it (a miss there is a slip).
+            tags.insert("sim_quality".into(), format!("{:.3}", r.quality));
         }
         if let Some(d) = r.dragged {
             tags.insert("sim_dragged".into(), d.to_string());
