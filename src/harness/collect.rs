@@ -195,7 +195,7 @@ pub const SCORE_BINS: usize = 10;
 /// on the camera that was segmented, by the hypothesis' score.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
 pub struct ScoreBin {
-    /// Windows kept.
+    /// Windows the labeler gave (kept or, by `negative_max_score`, dropped).
     pub windows: u64,
     /// Of them, on an object (the sim knows).
     pub on_object: u64,
