@@ -82,8 +82,8 @@ pub struct CurveArgs {
     #[arg(long, default_value_t = 0.2)]
     pub background_fraction: f64,
     /// A failed pick on a hypothesis the model scored at least this gives no background
-    /// window (a confident hypothesis that moved nothing is more often a missed grasp on an
-    /// object than background). Unset: every failed pick gives one, as the server labels.
+    /// window, on any camera (a failed pick on a confident hypothesis can be a missed grasp
+    /// on an object). Unset: every failed pick gives one, as the server labels.
     #[arg(long)]
     pub negative_max_score: Option<f64>,
     /// Collector threads (one sim robot and one single-threaded engine each).
@@ -378,14 +378,14 @@ fn collection_line(stage: usize, st: &CollectStats) -> String {
         .collect();
     format!(
         "stage {stage}: collected {} interactions at {:.1}/s; pick success {:.1} %; on a \
-         hypothesis nothing/blocked/slipped/nudged/lifted {:.1}/{:.1}/{:.1}/{:.1}/{:.1} %; \
+         hypothesis nothing/no hold/slipped/nudged/lifted {:.1}/{:.1}/{:.1}/{:.1}/{:.1} %; \
          {kept} failed-pick windows kept, {:.1} % on an object; by score tenth \
          (windows:on object) {}",
         st.interactions,
         st.rate(),
         100.0 * st.pick_success(),
         100.0 * h.nothing as f64 / n,
-        100.0 * h.blocked as f64 / n,
+        100.0 * h.no_hold as f64 / n,
         100.0 * h.slipped as f64 / n,
         100.0 * h.nudged as f64 / n,
         100.0 * h.grasped as f64 / n,
@@ -1092,21 +1092,25 @@ pub fn markdown(r: &CurveReport) -> String {
     }
     let _ = writeln!(
         s,
-        "\n## What the sim did in the picks per stage\n\nPicks on a hypothesis, then exploratory ones: the jaws closed on nothing; a miss that moved nothing because a jaw came down on material or it was too thin (blocked); a miss although the jaws closed on it (slipped); a miss that nudged it; an object lifted.\n\n| budget | on a hypothesis: nothing / blocked / slipped / nudged / lifted | exploratory: nothing / blocked / slipped / nudged / lifted |\n|---|---|---|"
+        "\n## What the sim did in the picks per stage\n\nPicks on a hypothesis, then exploratory ones: the jaws closed on nothing; a miss that moved nothing with a grasp quality of 0: a jaw on material, too thin, or placed where the jaws give no hold (no hold); a miss that moved nothing with a quality above 0 (slipped); a miss that nudged it; an object lifted.\n\n| budget | on a hypothesis: nothing / no hold / slipped / nudged / lifted | exploratory: nothing / no hold / slipped / nudged / lifted |\n|---|---|---|"
     );
     let modes = |m: &crate::harness::collect::PickModes| {
         let n = m.total().max(1) as f64;
         format!(
             "{:.1} / {:.1} / {:.1} / {:.1} / {:.1} % of {}",
             100.0 * m.nothing as f64 / n,
-            100.0 * m.blocked as f64 / n,
+            100.0 * m.no_hold as f64 / n,
             100.0 * m.slipped as f64 / n,
             100.0 * m.nudged as f64 / n,
             100.0 * m.grasped as f64 / n,
             m.total()
         )
     };
-    for st in &r.stages {
+    for st in r
+        .stages
+        .iter()
+        .filter(|st| st.stats.hypothesis_picks.total() + st.stats.explore_picks.total() > 0)
+    {
         let _ = writeln!(
             s,
             "| {} | {} | {} |",

@@ -85,22 +85,26 @@ fn tiny_curve_finishes_and_writes_its_tables() {
     // segmented camera (0) exactly the windows the labeler gave by score, none of them kept
     // unless an exploratory pick gave it.
     let n = |v: &serde_json::Value| v.as_u64().expect("a count");
-    let (mut dropped, mut by_score, mut kept, mut explored) = (0, 0, 0, 0);
+    let (mut dropped, mut by_score, mut kept, mut offered) = (0, 0, 0, 0);
     for st in stages {
         let s = &st["stats"];
         let cam0 = &s["cameras"][0];
         dropped += n(&cam0["confident_dropped"]);
         kept += n(&cam0["backgrounds"]);
+        offered += s["cameras"]
+            .as_array()
+            .expect("cameras")
+            .iter()
+            .map(|c| n(&c["backgrounds"]))
+            .sum::<u64>();
         by_score += s["failed_by_score"]
             .as_array()
             .expect("score bins")
             .iter()
             .map(|b| n(&b["windows"]))
             .sum::<u64>();
-        let e = &s["explore_picks"];
-        explored += n(&e["nothing"]) + n(&e["blocked"]) + n(&e["slipped"]);
         let h = &s["hypothesis_picks"];
-        let modes: u64 = ["nothing", "blocked", "slipped", "nudged", "grasped"]
+        let modes: u64 = ["nothing", "no_hold", "slipped", "nudged", "grasped"]
             .iter()
             .map(|k| n(&h[*k]))
             .sum();
@@ -108,7 +112,22 @@ fn tiny_curve_finishes_and_writes_its_tables() {
     }
     assert!(dropped > 0, "failed picks on hypotheses: {report}");
     assert_eq!(dropped, by_score, "{report}");
-    assert!(kept <= explored, "only exploratory windows kept: {report}");
+    // What reached the pool is what the stages kept: the dropped windows were not offered.
+    let last_offered = n(&stages.last().expect("a stage")["offered"][1]);
+    assert_eq!(last_offered, offered, "{report}");
+    let on_hypothesis: u64 = stages
+        .iter()
+        .map(|st| n(&st["stats"]["on_hypothesis"]))
+        .sum();
+    let interactions: u64 = stages
+        .iter()
+        .map(|st| n(&st["stats"]["interactions"]))
+        .sum();
+    // An exploratory pick gives at most one window per camera; a pick on a hypothesis none.
+    assert!(
+        kept <= interactions - on_hypothesis,
+        "only exploratory windows kept: {report}"
+    );
     let md = std::fs::read_to_string(out.join("curve.md")).unwrap();
     assert!(
         md.contains("What the sim did in the picks per stage"),

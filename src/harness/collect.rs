@@ -146,11 +146,13 @@ impl CameraStats {
 pub struct PickModes {
     /// The jaws closed on nothing.
     pub nothing: u64,
-    /// A missed grasp that left the object in place because a jaw came down on material
-    /// (the object too wide at that angle, or a neighbour) or it was too thin to hold.
-    pub blocked: u64,
-    /// A missed grasp that left the object in place although the jaws closed on it (the
-    /// grasp's quality or the sim's random miss).
+    /// A missed grasp that left the object in place with a grasp quality of 0 (to three
+    /// decimals, or not reported): a jaw came down on material (the object itself at that
+    /// angle, or a neighbour), the material was too thin to hold, or the jaws sat where they
+    /// give no hold (far off its centre, too little contact, too wide for the opening).
+    pub no_hold: u64,
+    /// A missed grasp that left the object in place although its quality was above 0 (the
+    /// sim's random miss, more likely the worse the grasp).
     pub slipped: u64,
     /// A missed grasp that nudged the object.
     pub nudged: u64,
@@ -167,7 +169,7 @@ impl PickModes {
         match tags.get("sim_outcome").map(String::as_str) {
             Some("nothing") => self.nothing += 1,
             Some("missed") if quality > 0.0 => self.slipped += 1,
-            Some("missed") => self.blocked += 1,
+            Some("missed") => self.no_hold += 1,
             Some("nudged") => self.nudged += 1,
             Some("grasped" | "grasped_with_neighbour") => self.grasped += 1,
             _ => {}
@@ -176,7 +178,7 @@ impl PickModes {
 
     fn add(&mut self, o: &PickModes) {
         self.nothing += o.nothing;
-        self.blocked += o.blocked;
+        self.no_hold += o.no_hold;
         self.slipped += o.slipped;
         self.nudged += o.nudged;
         self.grasped += o.grasped;
@@ -184,7 +186,7 @@ impl PickModes {
 
     /// All picks counted.
     pub fn total(&self) -> u64 {
-        self.nothing + self.blocked + self.slipped + self.nudged + self.grasped
+        self.nothing + self.no_hold + self.slipped + self.nudged + self.grasped
     }
 }
 
@@ -644,8 +646,8 @@ fn collect_one(
             .collect();
         let all_windows = background_windows(&meta, &untouched);
         let windows = background_windows(&meta, &facts);
-        // A confident hypothesis that moved nothing is more often a missed grasp on an
-        // object than background: with `negative_max_score` its windows are not kept.
+        // A failed pick on a confident hypothesis can be a missed grasp on an object rather
+        // than background: with `negative_max_score` its windows are not kept.
         let confident = match (&meta.hypothesis, opts.negative_max_score) {
             (Some(h), Some(t)) => h.score >= t,
             _ => false,
@@ -769,10 +771,12 @@ fn collect_one(
                     b.windows += 1;
                     b.on_object += u64::from(wrong);
                 }
+                // The key is drawn either way, so that the option changes no other offer's key.
+                let key = keep_rng.random();
                 if confident {
                     continue;
                 }
-                Sample::offer_shared(&pool.backgrounds, keep_rng.random(), || {
+                Sample::offer_shared(&pool.backgrounds, key, || {
                     Arc::new(TrainImage::background(
                         format!("fast-{k}-{i:07}-c{c}-background"),
                         &before[c],
@@ -861,7 +865,7 @@ mod tests {
         m.count(&std::collections::BTreeMap::new());
         let want = super::PickModes {
             nothing: 1,
-            blocked: 1,
+            no_hold: 1,
             slipped: 1,
             nudged: 1,
             grasped: 2,

@@ -109,8 +109,10 @@ impl Robot for SimRobot {
         tags.insert("sim_outcome".into(), outcome_tag(r.outcome).into());
         if let Some(o) = r.object {
             tags.insert("sim_object".into(), o.to_string());
-            // 0 when a jaw came down on material or the material slipped through the
-            // closed jaws; above 0 when the jaws closed on it (a miss there is a slip).
+            // The grasp's quality in [0, 1], to three decimals: 0 when a jaw came down on
+            // material, when the material was thinner than the closed jaws, or when the
+            // jaws sat where they give no hold (far off its centre, too little contact,
+            // too wide for the opening).
             tags.insert("sim_quality".into(), format!("{:.3}", r.quality));
         }
         if let Some(d) = r.dragged {
@@ -189,5 +191,35 @@ mod tests {
         assert!(tags["background"].starts_with("bg"));
         assert!(r.pick([f64::NAN, 1.0], 0.0).is_err());
         r.park().unwrap();
+    }
+
+    /// Every pick that acts on an object tags the grasp's quality, and picks at objects'
+    /// centres give both kinds: quality 0 (no hold) and above 0.
+    #[test]
+    fn a_pick_on_an_object_tags_its_grasp_quality() {
+        let (mut zero, mut positive) = (0, 0);
+        for seed in 0..12 {
+            for angle in [0.0, std::f64::consts::FRAC_PI_2] {
+                let mut r = SimRobot::new("sim-q", WorldConfig::default(), seed, 1).unwrap();
+                let o = r.world().objects_arena()[0];
+                let fb = r.pick([o.x, o.y], angle).unwrap();
+                let outcome = fb.tags["sim_outcome"].as_str();
+                if outcome == "nothing" {
+                    assert!(!fb.tags.contains_key("sim_quality"), "{:?}", fb.tags);
+                    continue;
+                }
+                let q: f64 = fb.tags["sim_quality"].parse().unwrap();
+                assert!((0.0..=1.0).contains(&q), "{:?}", fb.tags);
+                if outcome.starts_with("grasped") {
+                    assert!(q > 0.0, "a lift needs a hold: {:?}", fb.tags);
+                }
+                if q == 0.0 {
+                    zero += 1;
+                } else {
+                    positive += 1;
+                }
+            }
+        }
+        assert!(zero > 0 && positive > 0, "{zero} at 0, {positive} above");
     }
 }
