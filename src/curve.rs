@@ -369,8 +369,8 @@ struct Checkpoint {
 fn collection_line(stage: usize, st: &CollectStats) -> String {
     let h = &st.hypothesis_picks;
     let n = h.total().max(1) as f64;
-    let kept: u64 = st.cameras.iter().map(|c| c.backgrounds).sum();
-    let wrong: u64 = st.cameras.iter().map(|c| c.backgrounds_on_object).sum();
+    let all = st.all_cameras();
+    let (kept, wrong) = (all.backgrounds, all.backgrounds_on_object);
     let bins: Vec<String> = st
         .failed_by_score
         .iter()
@@ -443,24 +443,20 @@ fn load_resumed(args: &CurveArgs) -> anyhow::Result<Resumed> {
         .as_object()
         .expect("args_json is an object")
         .iter()
-        .filter(|(k, v)| {
-            // A key an older run did not record was unset (null) then.
-            !MAY_CHANGE_ON_RESUME.contains(&k.as_str())
-                && report
-                    .args
-                    .get(k.as_str())
-                    .unwrap_or(&serde_json::Value::Null)
-                    != *v
-        })
+        .filter(|(k, _)| !MAY_CHANGE_ON_RESUME.contains(&k.as_str()))
+        // A key an older run did not record was unset (null) then.
         .map(|(k, v)| {
-            format!(
-                "{k}: {} before, {v} now",
+            (
+                k,
                 report
                     .args
                     .get(k.as_str())
-                    .unwrap_or(&serde_json::Value::Null)
+                    .unwrap_or(&serde_json::Value::Null),
+                v,
             )
         })
+        .filter(|(_, before, now)| before != now)
+        .map(|(k, before, now)| format!("{k}: {before} before, {now} now"))
         .collect();
     if !differ.is_empty() {
         anyhow::bail!(
@@ -1049,27 +1045,10 @@ pub fn markdown(r: &CurveReport) -> String {
         "\n## Collection per stage\n\n| budget | acted on | interactions/s | pick success (camera 0 positive) | sim carried | failed picks' windows (all / kept) | of them on an object (all / kept) | dropped as confident (on an object) | random negatives on an unlabelled object | pool positives / backgrounds (of offered) | steps |\n|---|---|---|---|---|---|---|---|---|---|---|"
     );
     for st in &r.stages {
-        let bg: u64 = st.stats.cameras.iter().map(|c| c.backgrounds).sum();
-        let bad: u64 = st
-            .stats
-            .cameras
-            .iter()
-            .map(|c| c.backgrounds_on_object)
-            .sum();
-        let all: u64 = st.stats.cameras.iter().map(|c| c.candidates).sum();
-        let all_bad: u64 = st
-            .stats
-            .cameras
-            .iter()
-            .map(|c| c.candidates_on_object)
-            .sum();
-        let dropped: u64 = st.stats.cameras.iter().map(|c| c.confident_dropped).sum();
-        let dropped_bad: u64 = st
-            .stats
-            .cameras
-            .iter()
-            .map(|c| c.confident_dropped_on_object)
-            .sum();
+        let t = st.stats.all_cameras();
+        let (bg, bad) = (t.backgrounds, t.backgrounds_on_object);
+        let (all, all_bad) = (t.candidates, t.candidates_on_object);
+        let (dropped, dropped_bad) = (t.confident_dropped, t.confident_dropped_on_object);
         let _ = writeln!(
             s,
             "| {} | {} | {:.1} | {:.1} % | {:.1} % | {all} / {bg} | {:.1} % / {:.1} % | {dropped} ({:.1} %) | {:.1} % ({} draws) | {} / {} (of {} / {}) | {} |",

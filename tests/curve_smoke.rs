@@ -85,24 +85,22 @@ fn tiny_curve_finishes_and_writes_its_tables() {
     // segmented camera (0) exactly the windows the labeler gave by score, none of them kept
     // unless an exploratory pick gave it.
     let n = |v: &serde_json::Value| v.as_u64().expect("a count");
+    // The sum of `key` over the objects of the array `v`.
+    let sum = |v: &serde_json::Value, key: &str| -> u64 {
+        v.as_array()
+            .expect("an array")
+            .iter()
+            .map(|x| n(&x[key]))
+            .sum()
+    };
     let (mut dropped, mut by_score, mut kept, mut offered) = (0, 0, 0, 0);
     for st in stages {
         let s = &st["stats"];
         let cam0 = &s["cameras"][0];
         dropped += n(&cam0["confident_dropped"]);
         kept += n(&cam0["backgrounds"]);
-        offered += s["cameras"]
-            .as_array()
-            .expect("cameras")
-            .iter()
-            .map(|c| n(&c["backgrounds"]))
-            .sum::<u64>();
-        by_score += s["failed_by_score"]
-            .as_array()
-            .expect("score bins")
-            .iter()
-            .map(|b| n(&b["windows"]))
-            .sum::<u64>();
+        offered += sum(&s["cameras"], "backgrounds");
+        by_score += sum(&s["failed_by_score"], "windows");
         let h = &s["hypothesis_picks"];
         let modes: u64 = ["nothing", "no_hold", "slipped", "nudged", "grasped"]
             .iter()

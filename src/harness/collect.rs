@@ -258,6 +258,15 @@ impl CollectStats {
         })
     }
 
+    /// The cameras' counts summed.
+    pub fn all_cameras(&self) -> CameraStats {
+        let mut t = CameraStats::default();
+        for c in &self.cameras {
+            t.add(c);
+        }
+        t
+    }
+
     fn add(&mut self, o: &CollectStats) {
         self.interactions += o.interactions;
         self.on_hypothesis += o.on_hypothesis;
