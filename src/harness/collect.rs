@@ -143,6 +143,7 @@ impl CameraStats {
 
 /// What the sim did in a set of picks (the sim's `sim_outcome` and `sim_quality` tags).
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(default)]
 pub struct PickModes {
     /// The jaws closed on nothing.
     pub nothing: u64,
@@ -150,6 +151,7 @@ pub struct PickModes {
     /// decimals, or not reported): a jaw came down on material (the object itself at that
     /// angle, or a neighbour), the material was too thin to hold, or the jaws sat where they
     /// give no hold (far off its centre, too little contact, too wide for the opening).
+    #[serde(alias = "blocked")]
     pub no_hold: u64,
     /// A missed grasp that left the object in place although its quality was above 0 (the
     /// sim's random miss, more likely the worse the grasp).
