@@ -33,6 +33,9 @@ pub enum BenchCommand {
     /// through the fast in-process collection path, each stage continuing from the last
     /// version, beside strong supervision, bottom-up, CE vs RSL and passive pairs.
     Curve(crate::curve::CurveArgs),
+    /// The paper's centroid grasp against the planned grasp on the same picks (true masks
+    /// or a model's hypotheses): what the sim did, and why the misses missed.
+    Grasps(crate::grasps::BenchGraspsArgs),
 }
 
 /// `bench segment`.
@@ -74,6 +77,7 @@ pub fn run(cmd: BenchCommand) -> anyhow::Result<()> {
         BenchCommand::Experiments(a) => crate::experiments::run(a),
         BenchCommand::Curve(a) => crate::curve::run(a),
         BenchCommand::Abuse(a) => crate::abuse::run(a),
+        BenchCommand::Grasps(a) => crate::grasps::run(a),
     }
 }
 

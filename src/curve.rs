@@ -32,6 +32,8 @@ use commonfate_model::loss::MaskLoss;
 use commonfate_model::train::{RunOptions, TrainConfig};
 use commonfate_sim::dataset::{DatasetSpec, write_dataset};
 use commonfate_sim::{Split, WorldConfig};
+use commonfate_worker::cli_work::GraspKind;
+use commonfate_worker::grasp::{GraspMode, Gripper};
 use indicatif::{ProgressBar, ProgressStyle};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -125,6 +127,10 @@ pub struct CurveArgs {
     /// Skip the strong-supervision chain.
     #[arg(long)]
     pub no_strong: bool,
+    /// Where the robots' jaws go on a chosen hypothesis: `centroid` (the paper's) or
+    /// `planned` (both jaws off every hypothesis' mask, for the sim's gripper).
+    #[arg(long, value_enum, default_value_t = GraspKind::Centroid)]
+    pub grasp: GraspKind,
     /// Seeds of the CE vs RSL comparison at the largest budget (`--loss-seeds` alone: skip).
     #[arg(long, value_delimiter = ',', num_args = 0.., default_value = "1,2,3")]
     pub loss_seeds: Vec<u64>,
@@ -376,9 +382,11 @@ fn collection_line(stage: usize, st: &CollectStats) -> String {
         .iter()
         .map(|b| format!("{}:{}", b.windows, b.on_object))
         .collect();
+    let causes: Vec<String> = h.causes.counts().iter().map(u64::to_string).collect();
     format!(
         "stage {stage}: collected {} interactions at {:.1}/s; pick success {:.1} %; on a \
-         hypothesis nothing/no hold/slipped/nudged/lifted {:.1}/{:.1}/{:.1}/{:.1}/{:.1} %; \
+         hypothesis nothing/no hold/slipped/nudged/lifted {:.1}/{:.1}/{:.1}/{:.1}/{:.1} %, \
+         misses too wide/jaw on neighbour/jaw beside/too thin/no grip/slipped {}; \
          {kept} failed-pick windows kept, {:.1} % on an object; by score tenth \
          (windows:on object) {}",
         st.interactions,
@@ -389,6 +397,7 @@ fn collection_line(stage: usize, st: &CollectStats) -> String {
         100.0 * h.slipped as f64 / n,
         100.0 * h.nudged as f64 / n,
         100.0 * h.grasped as f64 / n,
+        causes.join("/"),
         100.0 * wrong as f64 / kept.max(1) as f64,
         bins.join(" ")
     )
@@ -414,6 +423,8 @@ fn args_json(args: &CurveArgs) -> serde_json::Value {
         "loss_seeds": args.loss_seeds, "ablate_windows": args.ablate_windows,
         "passive_budget": args.passive_budget, "preset": args.preset,
         "label_config": args.label_config, "negative_max_score": args.negative_max_score,
+        // The paper's grasp is recorded as unset, as runs from before the option record it.
+        "grasp": (args.grasp == GraspKind::Planned).then_some("planned"),
     })
 }
 
@@ -687,17 +698,28 @@ pub fn run(args: CurveArgs) -> anyhow::Result<()> {
     bar.inc(1);
 
     // 3. The active loop, with the strong chain beside it.
+    let world = WorldConfig {
+        background_interval: args.background_interval,
+        object_interval: args.object_interval,
+        ..WorldConfig::default()
+    };
+    let grasp = match args.grasp {
+        GraspKind::Centroid => GraspMode::Centroid,
+        GraspKind::Planned => GraspMode::Planned(Gripper {
+            opening: world.physics.gripper_opening,
+            finger_width: world.physics.finger_width,
+            jaw_thickness: world.physics.jaw_thickness,
+            ..Gripper::default()
+        }),
+    };
     let opts = CollectOptions {
         label,
         workers: args.workers,
         windows: args.policy_windows,
         scales: (!args.policy_scales.is_empty()).then(|| args.policy_scales.clone()),
-        world: WorldConfig {
-            background_interval: args.background_interval,
-            object_interval: args.object_interval,
-            ..WorldConfig::default()
-        },
+        world,
         negative_max_score: args.negative_max_score,
+        grasp,
         ..CollectOptions::default()
     };
     // Every stage's examples are offered to one pool, a uniform sample of all of them that
@@ -1097,6 +1119,40 @@ pub fn markdown(r: &CurveReport) -> String {
             modes(&st.stats.hypothesis_picks),
             modes(&st.stats.explore_picks)
         );
+    }
+    let causes = |m: &crate::harness::collect::PickModes| {
+        let c = m.causes.counts();
+        let n = m.causes.total().max(1) as f64;
+        format!(
+            "{} % of {}",
+            c.iter()
+                .map(|k| format!("{:.1}", 100.0 * *k as f64 / n))
+                .collect::<Vec<_>>()
+                .join(" / "),
+            m.causes.total()
+        )
+    };
+    let with_causes: Vec<_> = r
+        .stages
+        .iter()
+        .filter(|st| {
+            st.stats.hypothesis_picks.causes.total() + st.stats.explore_picks.causes.total() > 0
+        })
+        .collect();
+    if !with_causes.is_empty() {
+        let _ = writeln!(
+            s,
+            "\n## Why the missed picks lifted nothing\n\nEvery missed pick (no hold, slipped or nudged) by the sim's cause: a jaw on the object between the jaws, which does not fit the opening there (too wide); a jaw on a neighbour of it; nothing between the jaws and a jaw on an object beside them (jaw beside); material thinner than the closed jaws (too thin); jaws closed where they give no hold, quality 0 (no grip); a grasp with some quality that slipped.\n\n| budget | on a hypothesis: too wide / jaw on neighbour / jaw beside / too thin / no grip / slipped | exploratory: the same |\n|---|---|---|"
+        );
+        for st in with_causes {
+            let _ = writeln!(
+                s,
+                "| {} | {} | {} |",
+                st.budget,
+                causes(&st.stats.hypothesis_picks),
+                causes(&st.stats.explore_picks)
+            );
+        }
     }
     let bins = crate::harness::collect::SCORE_BINS;
     let _ = writeln!(

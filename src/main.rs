@@ -7,6 +7,7 @@ mod bench;
 mod curve;
 mod demo;
 mod experiments;
+mod grasps;
 mod harness;
 mod progress;
 mod pull;
@@ -71,7 +72,8 @@ fn main() -> anyhow::Result<()> {
         Command::Demo(_)
         | Command::Rearrange(_)
         | Command::Bench(bench::BenchCommand::Experiments(_))
-        | Command::Bench(bench::BenchCommand::Curve(_)) => "warn",
+        | Command::Bench(bench::BenchCommand::Curve(_))
+        | Command::Bench(bench::BenchCommand::Grasps(_)) => "warn",
         _ => "info",
     };
     // `serve` installs its own subscriber (text or JSON lines, `--log-json`).

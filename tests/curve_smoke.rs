@@ -107,6 +107,20 @@ fn tiny_curve_finishes_and_writes_its_tables() {
             .map(|k| n(&h[*k]))
             .sum();
         assert_eq!(modes, n(&s["on_hypothesis"]), "every pick's mode: {s}");
+        // The sim says why each missed pick missed.
+        for picks in [h, &s["explore_picks"]] {
+            let misses: u64 = ["no_hold", "slipped", "nudged"]
+                .iter()
+                .map(|k| n(&picks[*k]))
+                .sum();
+            let causes: u64 = picks["causes"]
+                .as_object()
+                .expect("the misses' causes")
+                .values()
+                .map(n)
+                .sum();
+            assert_eq!(causes, misses, "every miss's cause: {s}");
+        }
     }
     assert!(dropped > 0, "failed picks on hypotheses: {report}");
     assert_eq!(dropped, by_score, "{report}");
@@ -132,6 +146,7 @@ fn tiny_curve_finishes_and_writes_its_tables() {
         "{md}"
     );
     assert!(md.contains("by the acted-on hypothesis' score"), "{md}");
+    assert!(md.contains("Why the missed picks lifted nothing"), "{md}");
     for file in ["curve.md", "curve-ap30.png", "curve-ap50.png"] {
         assert!(out.join(file).is_file(), "{file} missing");
     }

@@ -92,6 +92,56 @@ pub enum PickOutcome {
     GraspedWithNeighbour,
 }
 
+/// Why a pick that touched material lifted nothing.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum MissCause {
+    /// A jaw came down on the object with the most material between the jaws: at this
+    /// angle and point it does not fit in the opening.
+    TooWide,
+    /// A jaw came down on a neighbour of the object between the jaws.
+    JawOnNeighbour,
+    /// Nothing lay between the jaws, but a jaw came down on an object beside them.
+    JawBeside,
+    /// The material between the jaws was thinner than the closed jaws' gap.
+    TooThin,
+    /// The jaws closed on it where they give no hold: a grasp quality of 0 (far off its
+    /// centre, too little contact, or too wide a span for the opening).
+    NoGrip,
+    /// The grasp had some quality and slipped (the random miss, likelier the worse the
+    /// grasp).
+    Slipped,
+}
+
+impl MissCause {
+    /// Every cause, in the order reports list them.
+    pub const ALL: [MissCause; 6] = [
+        MissCause::TooWide,
+        MissCause::JawOnNeighbour,
+        MissCause::JawBeside,
+        MissCause::TooThin,
+        MissCause::NoGrip,
+        MissCause::Slipped,
+    ];
+
+    /// The cause's name in tags and reports (`too_wide`, `jaw_on_neighbour`, ...).
+    pub fn name(self) -> &'static str {
+        match self {
+            MissCause::TooWide => "too_wide",
+            MissCause::JawOnNeighbour => "jaw_on_neighbour",
+            MissCause::JawBeside => "jaw_beside",
+            MissCause::TooThin => "too_thin",
+            MissCause::NoGrip => "no_grip",
+            MissCause::Slipped => "slipped",
+        }
+    }
+
+    /// The cause of a name given by [`MissCause::name`].
+    pub fn from_name(name: &str) -> Option<MissCause> {
+        MissCause::ALL.into_iter().find(|c| c.name() == name)
+    }
+}
+
 /// Report of one pick.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct PickReport {
@@ -109,6 +159,10 @@ pub struct PickReport {
     pub quality: f64,
     /// Whether the room light changed during this action.
     pub lighting_changed: bool,
+    /// Why a pick that touched material lifted nothing (`None` when it lifted an object or
+    /// touched nothing).
+    #[serde(default)]
+    pub miss: Option<MissCause>,
 }
 
 impl PickReport {
@@ -121,6 +175,7 @@ impl PickReport {
             neighbour_clamped: false,
             quality: 0.0,
             lighting_changed: false,
+            miss: None,
         }
     }
 }
@@ -219,15 +274,17 @@ pub(crate) fn pick<R: Rng + ?Sized>(
         .max_by_key(|c| (c.between, usize::MAX - c.index))
         .expect("non-empty; this is a bug");
     let main_index = main.index;
+    let main_between = main.between;
     let main_id = scene.objects[main_index].id;
 
-    let missed = |scene: &mut Scene, rng: &mut R, index: usize, quality: f64| {
+    let missed = |scene: &mut Scene, rng: &mut R, index: usize, quality: f64, cause| {
         let id = scene.objects[index].id;
         let nudged = rng.random::<f64>() < phys.nudge_rate && nudge(scene, index, angle, phys, rng);
         let report = PickReport {
             outcome: PickOutcome::Missed { nudged },
             object: Some(id),
             quality,
+            miss: Some(cause),
             ..PickReport::nothing()
         };
         (report, None)
@@ -240,14 +297,21 @@ pub(crate) fn pick<R: Rng + ?Sized>(
     {
         // A jaw came down on material (the object itself if it is too wide this way,
         // or a neighbour): the gripper cannot close, and what it hit may be pushed.
-        return missed(scene, rng, hit.index, 0.0);
+        let cause = if main_between == 0 {
+            MissCause::JawBeside
+        } else if hit.index == main_index {
+            MissCause::TooWide
+        } else {
+            MissCause::JawOnNeighbour
+        };
+        return missed(scene, rng, hit.index, 0.0, cause);
     }
     let clamped: Vec<&Contact> = contacts.iter().filter(|c| c.between > 0).collect();
     let s_min = clamped.iter().map(|c| c.s_min).fold(f64::MAX, f64::min) - 1.0;
     let s_max = clamped.iter().map(|c| c.s_max).fold(f64::MIN, f64::max) + 1.0;
     let width = s_max - s_min;
     if width < phys.closed_gap {
-        return missed(scene, rng, main_index, 0.0);
+        return missed(scene, rng, main_index, 0.0, MissCause::TooThin);
     }
 
     // Grasp quality of the main object.
@@ -265,7 +329,12 @@ pub(crate) fn pick<R: Rng + ?Sized>(
     let f_fit = 1.0 - smoothstep(0.88, 1.0, width / phys.gripper_opening);
     let quality = f_center * f_cov * f_fit;
     if rng.random::<f64>() >= (1.0 - phys.miss_rate) * quality {
-        return missed(scene, rng, main_index, quality);
+        let cause = if quality > 0.0 {
+            MissCause::Slipped
+        } else {
+            MissCause::NoGrip
+        };
+        return missed(scene, rng, main_index, quality, cause);
     }
 
     // Success: the main object and anything clamped with it leave the table.
@@ -605,6 +674,100 @@ mod tests {
         assert_eq!(r.outcome, PickOutcome::Nothing);
         assert!(held.is_none());
         assert_eq!(s, before);
+    }
+
+    /// The material point with the least x among those within `band` px of row `y` (or of
+    /// any row when `y` is `None`).
+    fn leftmost(o: &ObjectPose, y: Option<f64>, band: f64) -> Option<[f64; 2]> {
+        o.arena_points()
+            .filter(|p| y.is_none_or(|y| (p[1] - y).abs() <= band))
+            .min_by(|a, b| a[0].total_cmp(&b[0]))
+    }
+
+    #[test]
+    fn a_miss_says_why_the_jaws_did_not_hold() {
+        let phys = PickPhysics::default();
+        let half = phys.gripper_opening / 2.0;
+        let jaw_mid = half + phys.jaw_thickness / 2.0;
+        let mut rng = ChaCha8Rng::seed_from_u64(4);
+        let (mut too_wide, mut neighbour, mut checked) = (0, 0, 0);
+        for id in 0..36 {
+            let s = lone(id);
+            let o = s.objects[0];
+            // The right jaw (closing along x) lands on the object's leftmost point with
+            // nothing between the jaws.
+            let l = leftmost(&o, None, 0.0).unwrap();
+            let (r, held) = pick(&mut s.clone(), l[0] - jaw_mid, l[1], 0.0, &phys, &mut rng);
+            assert!(held.is_none(), "id {id}: {r:?}");
+            assert_eq!(r.miss, Some(MissCause::JawBeside), "id {id}: {r:?}");
+            assert_eq!((r.object, r.quality), (Some(o.id), 0.0), "id {id}");
+            // The same point just between the jaws, the right jaw on the material
+            // beyond it: the object does not fit in the opening.
+            let l = leftmost(&o, Some(o.y), 0.5).unwrap();
+            let (r, _) = pick(
+                &mut s.clone(),
+                l[0] - half + 2.0,
+                l[1],
+                0.0,
+                &phys,
+                &mut rng,
+            );
+            if r.miss == Some(MissCause::TooWide) {
+                too_wide += 1;
+                assert_eq!(r.object, Some(o.id), "id {id}");
+            }
+            // Centred on an object that fits the opening, a neighbour under the right jaw.
+            let fits = o.arena_points().all(|p| {
+                (p[1] - o.y).abs() > phys.finger_width / 2.0 || (p[0] - o.x).abs() <= half
+            });
+            if fits {
+                checked += 1;
+                let b0 = ObjectPose {
+                    id: (id + 7) % 36,
+                    ..o
+                };
+                let lb = leftmost(&b0, None, 0.0).unwrap();
+                let b = ObjectPose {
+                    x: b0.x + o.x + jaw_mid - lb[0],
+                    y: b0.y + o.y - lb[1],
+                    ..b0
+                };
+                let mut two = s.clone();
+                two.objects.push(b);
+                let (r, held) = pick(&mut two, o.x, o.y, 0.0, &phys, &mut rng);
+                assert!(held.is_none(), "id {id}: {r:?}");
+                if r.miss == Some(MissCause::JawOnNeighbour) {
+                    neighbour += 1;
+                    assert_eq!(r.object, Some(b.id), "the pushed one is the neighbour");
+                }
+            }
+        }
+        assert!(too_wide >= 30, "{too_wide} of 36 too wide");
+        assert!(checked >= 10, "{checked} objects fit the opening");
+        assert_eq!(neighbour, checked, "a jaw on the neighbour each time");
+
+        // Over random picks near objects: a cause exactly when the jaws touched material
+        // and lifted nothing; a quality above 0 only for what slipped (or was lifted).
+        let mut seen = std::collections::BTreeSet::new();
+        for k in 0..2000 {
+            let mut s = lone(k % 36);
+            let o = s.objects[0];
+            let (x, y) = (
+                o.x + rng.random_range(-60.0..60.0),
+                o.y + rng.random_range(-60.0..60.0),
+            );
+            let (r, _) = pick(&mut s, x, y, rng.random_range(-PI..PI), &phys, &mut rng);
+            let missed = matches!(r.outcome, PickOutcome::Missed { .. });
+            assert_eq!(r.miss.is_some(), missed, "{r:?}");
+            if let Some(c) = r.miss {
+                assert_eq!(c == MissCause::Slipped, r.quality > 0.0, "{r:?}");
+                assert_eq!(MissCause::from_name(c.name()), Some(c));
+                seen.insert(c.name());
+            }
+        }
+        for c in ["too_wide", "jaw_beside", "no_grip", "slipped"] {
+            assert!(seen.contains(c), "{c} never happened: {seen:?}");
+        }
     }
 
     #[test]

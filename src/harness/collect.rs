@@ -61,6 +61,9 @@ pub struct CollectOptions {
     /// A failed pick on a hypothesis scored at least this gives no background window
     /// (`None`: every failed pick gives one, as the server's labeler does).
     pub negative_max_score: Option<f64>,
+    /// Where the robots' jaws go on a chosen hypothesis (default: the paper's centroid
+    /// grasp).
+    pub grasp: commonfate_worker::grasp::GraspMode,
 }
 
 impl Default for CollectOptions {
@@ -75,6 +78,7 @@ impl Default for CollectOptions {
             label: LabelConfig::default(),
             world: WorldConfig::default(),
             negative_max_score: None,
+            grasp: Default::default(),
         }
     }
 }
@@ -160,10 +164,72 @@ pub struct PickModes {
     pub nudged: u64,
     /// An object was lifted (alone or with a neighbour).
     pub grasped: u64,
+    /// Why the missed picks (no hold, slipped and nudged) lifted nothing, where the sim
+    /// said (its `sim_miss` tag).
+    pub causes: MissCauses,
+}
+
+/// Why missed picks lifted nothing, as the sim's `sim_miss` tag says (its `MissCause`).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct MissCauses {
+    /// A jaw came down on the object between the jaws: it does not fit the opening there.
+    pub too_wide: u64,
+    /// A jaw came down on a neighbour of the object between the jaws.
+    pub jaw_on_neighbour: u64,
+    /// Nothing between the jaws; a jaw came down on an object beside them.
+    pub jaw_beside: u64,
+    /// The material between the jaws was thinner than the closed gap.
+    pub too_thin: u64,
+    /// The jaws closed where they give no hold (grasp quality 0).
+    pub no_grip: u64,
+    /// A grasp with some quality slipped.
+    pub slipped: u64,
+}
+
+impl MissCauses {
+    /// The counts in the order of [`commonfate_sim::physics::MissCause::ALL`].
+    pub fn counts(&self) -> [u64; 6] {
+        [
+            self.too_wide,
+            self.jaw_on_neighbour,
+            self.jaw_beside,
+            self.too_thin,
+            self.no_grip,
+            self.slipped,
+        ]
+    }
+
+    fn count_mut(&mut self, c: commonfate_sim::physics::MissCause) -> &mut u64 {
+        use commonfate_sim::physics::MissCause as C;
+        match c {
+            C::TooWide => &mut self.too_wide,
+            C::JawOnNeighbour => &mut self.jaw_on_neighbour,
+            C::JawBeside => &mut self.jaw_beside,
+            C::TooThin => &mut self.too_thin,
+            C::NoGrip => &mut self.no_grip,
+            C::Slipped => &mut self.slipped,
+        }
+    }
+
+    fn add(&mut self, o: &MissCauses) {
+        for (c, n) in commonfate_sim::physics::MissCause::ALL
+            .into_iter()
+            .zip(o.counts())
+        {
+            *self.count_mut(c) += n;
+        }
+    }
+
+    /// All misses with a cause.
+    pub fn total(&self) -> u64 {
+        self.counts().iter().sum()
+    }
 }
 
 impl PickModes {
-    fn count(&mut self, tags: &std::collections::BTreeMap<String, String>) {
+    /// Counts one pick by the sim's tags on its feedback.
+    pub fn count(&mut self, tags: &std::collections::BTreeMap<String, String>) {
         let quality = tags
             .get("sim_quality")
             .and_then(|q| q.parse::<f64>().ok())
@@ -176,6 +242,12 @@ impl PickModes {
             Some("grasped" | "grasped_with_neighbour") => self.grasped += 1,
             _ => {}
         }
+        if let Some(c) = tags
+            .get("sim_miss")
+            .and_then(|n| commonfate_sim::physics::MissCause::from_name(n))
+        {
+            *self.causes.count_mut(c) += 1;
+        }
     }
 
     fn add(&mut self, o: &PickModes) {
@@ -184,6 +256,7 @@ impl PickModes {
         self.slipped += o.slipped;
         self.nudged += o.nudged;
         self.grasped += o.grasped;
+        self.causes.add(&o.causes);
     }
 
     /// All picks counted.
@@ -502,7 +575,10 @@ fn collect_one(
         .map_or("none".to_string(), |f| f.to_string_lossy().into_owned());
     let mut robot = SimRobot::new(format!("fast-{k}"), opts.world.clone(), seed, opts.cameras)?;
     let cal = robot.calibration().clone();
-    let policy_cfg = PolicyConfig::default();
+    let policy_cfg = PolicyConfig {
+        grasp: opts.grasp,
+        ..PolicyConfig::default()
+    };
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5eed_c011);
     let seg_opts = ProposalOptions {
         max: opts.max_hypotheses,
@@ -874,12 +950,22 @@ mod tests {
         m.count(&tags("grasped", Some("0.9")));
         m.count(&tags("grasped_with_neighbour", Some("0.8")));
         m.count(&std::collections::BTreeMap::new());
+        let mut t = tags("nudged", Some("0.000"));
+        t.insert("sim_miss".to_string(), "jaw_on_neighbour".to_string());
+        m.count(&t);
+        // A cause the sim does not name is not counted.
+        t.insert("sim_miss".to_string(), "bad_luck".to_string());
+        m.count(&t);
         let want = super::PickModes {
             nothing: 1,
             no_hold: 1,
             slipped: 1,
-            nudged: 1,
+            nudged: 3,
             grasped: 2,
+            causes: super::MissCauses {
+                jaw_on_neighbour: 1,
+                ..Default::default()
+            },
         };
         assert_eq!(m, want);
         assert_eq!(super::score_bin(0.0), 0);

@@ -11,6 +11,7 @@ use commonfate_proto::wire::SegmentQuery;
 
 use crate::client::{Client, ClientConfig};
 use crate::daemon::{Daemon, DaemonConfig, StepOutcome};
+use crate::grasp::{GraspMode, Gripper};
 use crate::policy::PolicyConfig;
 #[cfg(feature = "sim")]
 use crate::robot::SimRobot;
@@ -27,6 +28,16 @@ pub enum RobotKind {
     Sim,
     /// A real arm behind the JSON-over-HTTP robot bridge (worker/BRIDGE.md).
     Http,
+}
+
+/// Where the jaws go on a chosen hypothesis.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum GraspKind {
+    /// The paper's: at the mask's centroid, the jaws closing across its major axis.
+    Centroid,
+    /// Searched around the centroid so that both jaws come down off every hypothesis'
+    /// mask (needs the gripper's size: --gripper-opening, --finger-width, --jaw-thickness).
+    Planned,
 }
 
 /// Why `--robot sim` is refused by a worker built without the `sim` feature.
@@ -95,6 +106,23 @@ pub struct WorkArgs {
     /// Random picks and places keep this far from the arena border (arena units).
     #[arg(long, env = "COMMONFATE_MARGIN", default_value_t = 40.0)]
     pub margin: f64,
+    /// Where the jaws go on a chosen hypothesis: `centroid` (the paper's) or `planned`
+    /// (both jaws off every hypothesis' mask, nearest the paper's grasp).
+    #[arg(long, env = "COMMONFATE_GRASP", value_enum, default_value_t = GraspKind::Centroid)]
+    pub grasp: GraspKind,
+    /// With `--grasp planned`: the open jaws' inner distance (arena units; default: the
+    /// simulated gripper's 84).
+    #[arg(long, env = "COMMONFATE_GRIPPER_OPENING", default_value_t = 84.0)]
+    pub gripper_opening: f64,
+    /// With `--grasp planned`: a jaw's width across the closing direction (arena units).
+    #[arg(long, env = "COMMONFATE_FINGER_WIDTH", default_value_t = 14.0)]
+    pub finger_width: f64,
+    /// With `--grasp planned`: a jaw's thickness along the closing direction (arena units).
+    #[arg(long, env = "COMMONFATE_JAW_THICKNESS", default_value_t = 6.0)]
+    pub jaw_thickness: f64,
+    /// With `--grasp planned`: the largest share of the opening an object may span.
+    #[arg(long, env = "COMMONFATE_GRASP_FILL", default_value_t = 0.85)]
+    pub grasp_fill: f64,
     /// Sim world configuration (JSON `WorldConfig`; default: the paper's setup).
     #[arg(long, env = "COMMONFATE_WORLD_CONFIG")]
     pub world_config: Option<PathBuf>,
@@ -164,6 +192,20 @@ pub fn run(args: WorkArgs) -> anyhow::Result<()> {
         timeout: secs("http-timeout", args.http_timeout)?,
         segment,
     });
+    let grasp = match args.grasp {
+        GraspKind::Centroid => GraspMode::Centroid,
+        GraspKind::Planned => {
+            let g = Gripper {
+                opening: args.gripper_opening,
+                finger_width: args.finger_width,
+                jaw_thickness: args.jaw_thickness,
+                fill: args.grasp_fill,
+            };
+            g.validate()
+                .map_err(|e| anyhow::anyhow!("--grasp planned: {e}"))?;
+            GraspMode::Planned(g)
+        }
+    };
     let config = DaemonConfig {
         interactions: args.interactions,
         cameras: args.cameras,
@@ -173,6 +215,7 @@ pub fn run(args: WorkArgs) -> anyhow::Result<()> {
         policy: PolicyConfig {
             primary_camera: 0,
             margin: args.margin,
+            grasp,
         },
         seed: args.seed,
         robot_id: args.robot_id.clone(),

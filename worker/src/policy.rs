@@ -1,13 +1,17 @@
 //! The paper's interaction policy (Algorithm 1), as pure functions of the hypotheses, the
 //! calibration and a seeded RNG: choose one hypothesis uniformly at random, grasp at its
 //! centroid with the jaws closing perpendicular to its major axis, place at a uniformly
-//! random arena location; with no hypotheses, a random exploratory pick.
+//! random arena location; with no hypotheses, a random exploratory pick. With
+//! [`GraspMode::Planned`] the grasp on the chosen hypothesis is searched instead
+//! ([`crate::grasp`]), drawing nothing more from the RNG.
 
 use std::f64::consts::{FRAC_PI_2, PI};
 
+use commonfate_proto::mask::Mask;
 use commonfate_proto::wire::{ChosenHypothesis, Hypothesis};
 use rand::Rng;
 
+use crate::grasp::{GraspMode, plan_grasp};
 use crate::robot::{Calibration, RobotError};
 
 /// Policy settings.
@@ -17,6 +21,8 @@ pub struct PolicyConfig {
     pub primary_camera: usize,
     /// Random picks and places keep this far from the arena border (arena units).
     pub margin: f64,
+    /// Where the jaws go on a chosen hypothesis (default: the paper's centroid grasp).
+    pub grasp: GraspMode,
 }
 
 impl Default for PolicyConfig {
@@ -24,6 +30,7 @@ impl Default for PolicyConfig {
         PolicyConfig {
             primary_camera: 0,
             margin: 40.0,
+            grasp: GraspMode::Centroid,
         }
     }
 }
@@ -89,6 +96,79 @@ pub fn random_arena_point(cal: &Calibration, margin: f64, rng: &mut impl Rng) ->
     [pick(lo[0], hi[0], rng), pick(lo[1], hi[1], rng)]
 }
 
+/// The image direction (folded) of arena direction `angle` at arena point `arena`, for the
+/// record.
+fn image_angle(
+    cal: &Calibration,
+    cam: usize,
+    arena: [f64; 2],
+    angle: f64,
+) -> Result<f64, RobotError> {
+    let px = cal.arena_to_pixel(cam, arena)?;
+    let q = [arena[0] + 8.0 * angle.cos(), arena[1] + 8.0 * angle.sin()];
+    let qp = cal.arena_to_pixel(cam, q)?;
+    Ok(fold_half_turn((qp[1] - px[1]).atan2(qp[0] - px[0])))
+}
+
+/// A grasp on a hypothesis.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Grasp {
+    /// Pick point in the primary camera's image.
+    pub px: [f64; 2],
+    /// Pick point on the arena.
+    pub arena: [f64; 2],
+    /// Jaw closing direction in the image, folded into (-pi/2, pi/2].
+    pub angle_px: f64,
+    /// The same direction on the arena.
+    pub angle_arena: f64,
+}
+
+/// The grasp on hypothesis `i` of `hs` (masks of the primary camera), as `cfg.grasp` places
+/// it. The hypothesis' centroid must be finite.
+pub fn grasp_on(
+    cfg: &PolicyConfig,
+    cal: &Calibration,
+    hs: &[Hypothesis],
+    i: usize,
+) -> Result<Grasp, RobotError> {
+    let cam = cfg.primary_camera;
+    let (px, angle_px) = grasp_of(&hs[i]);
+    let planned = match &cfg.grasp {
+        GraspMode::Centroid => None,
+        GraspMode::Planned(gripper) => {
+            // A mask that does not decode is left out of the plan (and the paper's grasp
+            // taken when it is the chosen one's).
+            let masks: Vec<Mask> = hs
+                .iter()
+                .map(|h| Mask::from_rle(&h.mask).unwrap_or_else(|_| Mask::new(1, 1)))
+                .collect();
+            plan_grasp(gripper, cal, cam, &masks, i, px, angle_px)?
+        }
+    };
+    let (arena, angle_arena) = match planned {
+        Some(p) => p,
+        None => (
+            cal.pixel_to_arena(cam, px)?,
+            cal.angle_to_arena(cam, px, angle_px)?,
+        ),
+    };
+    // A centroid on the image border can fall just off the arena: pick at the nearest
+    // arena point (the arm must never be sent outside its workspace).
+    let arena = cal.clamp(arena, 0.0);
+    let px = cal.arena_to_pixel(cam, arena)?;
+    let angle_px = if planned.is_some() {
+        image_angle(cal, cam, arena, angle_arena)?
+    } else {
+        angle_px
+    };
+    Ok(Grasp {
+        px,
+        arena,
+        angle_px,
+        angle_arena,
+    })
+}
+
 /// Plans one interaction. `hypotheses` is `None` when there is no usable segmentation
 /// (no model yet, the server unavailable) or `Some((model_version, list))`.
 pub fn plan(
@@ -102,43 +182,32 @@ pub fn plan(
         if hs.is_empty() {
             None
         } else {
-            Some((v, &hs[rng.random_range(0..hs.len())]))
+            let i = rng.random_range(0..hs.len());
+            Some((v, hs, i))
         }
     });
     let (source, pick_px, pick_arena, angle_px, angle_arena) = match chosen {
-        Some((version, h)) if h.centroid.iter().all(|v| v.is_finite()) => {
-            let (px, angle_px) = grasp_of(h);
-            let arena = cal.pixel_to_arena(cam, px)?;
-            let angle_arena = cal.angle_to_arena(cam, px, angle_px)?;
-            // A centroid on the image border can fall just off the arena: pick at the
-            // nearest arena point (the arm must never be sent outside its workspace).
-            let arena = cal.clamp(arena, 0.0);
-            let px = cal.arena_to_pixel(cam, arena)?;
+        Some((version, hs, i)) if hs[i].centroid.iter().all(|v| v.is_finite()) => {
+            let g = grasp_on(cfg, cal, hs, i)?;
             (
                 PickSource::Hypothesis {
                     model_version: version.to_string(),
                     hypothesis: ChosenHypothesis {
                         camera: Some(cam as u32),
-                        ..ChosenHypothesis::from(h)
+                        ..ChosenHypothesis::from(&hs[i])
                     },
                 },
-                px,
-                arena,
-                angle_px,
-                angle_arena,
+                g.px,
+                g.arena,
+                g.angle_px,
+                g.angle_arena,
             )
         }
         _ => {
             let arena = random_arena_point(cal, cfg.margin, rng);
             let angle_arena = fold_half_turn(rng.random_range(-PI..PI));
             let px = cal.arena_to_pixel(cam, arena)?;
-            // The image direction of the arena angle, for the record.
-            let q = [
-                arena[0] + 8.0 * angle_arena.cos(),
-                arena[1] + 8.0 * angle_arena.sin(),
-            ];
-            let qp = cal.arena_to_pixel(cam, q)?;
-            let angle_px = fold_half_turn((qp[1] - px[1]).atan2(qp[0] - px[0]));
+            let angle_px = image_angle(cal, cam, arena, angle_arena)?;
             (PickSource::Explore, px, arena, angle_px, angle_arena)
         }
     };
@@ -229,6 +298,60 @@ mod tests {
         assert!(cal.contains(p.place_arena));
         let m = PolicyConfig::default().margin;
         assert!(p.place_arena[0] >= m && p.place_arena[0] <= 200.0 - m);
+    }
+
+    /// The planned grasp draws nothing more from the RNG: the same hypothesis and place as
+    /// the paper's grasp, the jaws turned off the neighbour it would put a jaw on.
+    #[test]
+    fn a_planned_grasp_changes_only_the_grasp() {
+        let cal = identity_cal();
+        // The bar (jaws closing along y) with a second bar 25 px below it.
+        let a = bar();
+        let mut b = bar();
+        let below = Mask::from_fn(430, 350, |x, y| {
+            (70..130).contains(&x) && (80..92).contains(&y)
+        });
+        b.id = 1;
+        b.mask = below.to_rle();
+        b.bbox = below.bbox().unwrap();
+        b.centroid = below.centroid().unwrap();
+        let hs = [a.clone(), b];
+        let planned = PolicyConfig {
+            grasp: GraspMode::Planned(crate::grasp::Gripper::default()),
+            ..PolicyConfig::default()
+        };
+        let (mut turned, mut same) = (0, 0);
+        for seed in 0..16 {
+            let paper = plan(
+                &PolicyConfig::default(),
+                &cal,
+                Some(("v", &hs)),
+                &mut ChaCha8Rng::seed_from_u64(seed),
+            )
+            .unwrap();
+            let p = plan(
+                &planned,
+                &cal,
+                Some(("v", &hs)),
+                &mut ChaCha8Rng::seed_from_u64(seed),
+            )
+            .unwrap();
+            assert_eq!(p.source, paper.source, "seed {seed}");
+            assert_eq!(p.place_arena, paper.place_arena, "seed {seed}");
+            // Closing along y puts a jaw on the other bar: the plan turns.
+            assert!((paper.gripper_angle_arena.abs() - FRAC_PI_2).abs() < 1e-9);
+            if (p.gripper_angle_arena.abs() - FRAC_PI_2).abs() > 0.2 {
+                turned += 1;
+            } else {
+                same += 1;
+            }
+            assert!(
+                (p.gripper_angle_px - p.gripper_angle_arena).abs() < 1e-9,
+                "identity calibration: {p:?}"
+            );
+            assert_eq!(p.pick_px, p.pick_arena);
+        }
+        assert_eq!((turned, same), (16, 0));
     }
 
     #[test]

@@ -186,6 +186,7 @@ fn a_robot_error_parks_the_arm_and_says_why() {
         policy: commonfate_worker::policy::PolicyConfig {
             primary_camera: 0,
             margin: 5.0,
+            ..Default::default()
         },
         ..DaemonConfig::default()
     };

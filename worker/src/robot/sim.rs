@@ -115,6 +115,11 @@ impl Robot for SimRobot {
             // too wide for the opening).
             tags.insert("sim_quality".into(), format!("{:.3}", r.quality));
         }
+        if let Some(c) = r.miss {
+            // Why the jaws did not hold: a jaw on the object or a neighbour, too thin, no
+            // grip, or slipped.
+            tags.insert("sim_miss".into(), c.name().into());
+        }
         if let Some(d) = r.dragged {
             tags.insert("sim_dragged".into(), d.to_string());
         }
@@ -193,8 +198,8 @@ mod tests {
         r.park().unwrap();
     }
 
-    /// Every pick that acts on an object tags the grasp's quality, and picks at objects'
-    /// centres give both kinds: quality 0 (no hold) and above 0.
+    /// Every pick that acts on an object tags the grasp's quality, and every miss its cause;
+    /// picks at objects' centres give both kinds: quality 0 (no hold) and above 0.
     #[test]
     fn a_pick_on_an_object_tags_its_grasp_quality() {
         let (mut zero, mut positive) = (0, 0);
@@ -213,6 +218,9 @@ mod tests {
                 if outcome.starts_with("grasped") {
                     assert!(q > 0.0, "a lift needs a hold: {:?}", fb.tags);
                 }
+                // A miss says why; a lift has nothing to explain.
+                let missed = matches!(outcome, "missed" | "nudged");
+                assert_eq!(fb.tags.contains_key("sim_miss"), missed, "{:?}", fb.tags);
                 if q == 0.0 {
                     zero += 1;
                 } else {
