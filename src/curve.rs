@@ -128,7 +128,8 @@ pub struct CurveArgs {
     #[arg(long)]
     pub no_strong: bool,
     /// Where the robots' jaws go on a chosen hypothesis: `centroid` (the paper's) or
-    /// `planned` (both jaws off every hypothesis' mask, for the sim's gripper).
+    /// `planned` (the grasp near the centroid whose jaws meet the fewest hypothesis masks,
+    /// for the sim's gripper).
     #[arg(long, value_enum, default_value_t = GraspKind::Centroid)]
     pub grasp: GraspKind,
     /// Seeds of the CE vs RSL comparison at the largest budget (`--loss-seeds` alone: skip).

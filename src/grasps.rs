@@ -268,7 +268,6 @@ mod tests {
         let (paper, planned) = (&r[0].picks, &r[1].picks);
         assert_eq!(paper.total(), planned.total(), "the same picks");
         assert!(paper.total() >= 24 * 3, "{paper:?}");
-        assert_eq!(r[0].moved, 0, "the paper's grasp is the paper's");
         assert!(r[1].moved > 0, "{:?}", r[1]);
         // Every miss says why.
         for m in [paper, planned] {

@@ -46,6 +46,9 @@ fn tiny_curve_finishes_and_writes_its_tables() {
             // Every failed pick on a hypothesis is confident enough to give no window.
             "--negative-max-score",
             "0",
+            // The robots grasp with the planner (the other curve tests: the paper's grasp).
+            "--grasp",
+            "planned",
         ])
         .collect();
     let (status, err) = curve(&args, &out);
@@ -147,6 +150,7 @@ fn tiny_curve_finishes_and_writes_its_tables() {
     );
     assert!(md.contains("by the acted-on hypothesis' score"), "{md}");
     assert!(md.contains("Why the missed picks lifted nothing"), "{md}");
+    assert_eq!(report["args"]["grasp"], "planned", "{report}");
     for file in ["curve.md", "curve-ap30.png", "curve-ap50.png"] {
         assert!(out.join(file).is_file(), "{file} missing");
     }

@@ -690,7 +690,7 @@ mod tests {
         let half = phys.gripper_opening / 2.0;
         let jaw_mid = half + phys.jaw_thickness / 2.0;
         let mut rng = ChaCha8Rng::seed_from_u64(4);
-        let (mut too_wide, mut neighbour, mut checked) = (0, 0, 0);
+        let (mut too_wide, mut neighbour, mut checked, mut thin) = (0, 0, 0, 0);
         for id in 0..36 {
             let s = lone(id);
             let o = s.objects[0];
@@ -715,6 +715,24 @@ mod tests {
             if r.miss == Some(MissCause::TooWide) {
                 too_wide += 1;
                 assert_eq!(r.object, Some(o.id), "id {id}");
+            }
+            // Only the object's topmost tip between the jaws (closing along x, the jaws'
+            // width reaching just past it): too thin to hold.
+            let top = o
+                .arena_points()
+                .min_by(|a, b| a[1].total_cmp(&b[1]))
+                .unwrap();
+            let (r, _) = pick(
+                &mut s.clone(),
+                top[0],
+                top[1] - phys.finger_width / 2.0 + 0.5,
+                0.0,
+                &phys,
+                &mut rng,
+            );
+            if r.miss == Some(MissCause::TooThin) {
+                thin += 1;
+                assert_eq!((r.object, r.quality), (Some(o.id), 0.0), "id {id}");
             }
             // Centred on an object that fits the opening, a neighbour under the right jaw.
             let fits = o.arena_points().all(|p| {
@@ -743,6 +761,7 @@ mod tests {
             }
         }
         assert!(too_wide >= 30, "{too_wide} of 36 too wide");
+        assert!(thin >= 18, "{thin} of 36 too thin");
         assert!(checked >= 10, "{checked} objects fit the opening");
         assert_eq!(neighbour, checked, "a jaw on the neighbour each time");
 

@@ -35,8 +35,8 @@ pub enum RobotKind {
 pub enum GraspKind {
     /// The paper's: at the mask's centroid, the jaws closing across its major axis.
     Centroid,
-    /// Searched around the centroid so that both jaws come down off every hypothesis'
-    /// mask (needs the gripper's size: --gripper-opening, --finger-width, --jaw-thickness).
+    /// Searched around the centroid for the jaws to come down on the fewest hypothesis
+    /// masks (needs the gripper's size: --gripper-opening, --finger-width, --jaw-thickness).
     Planned,
 }
 
@@ -107,7 +107,7 @@ pub struct WorkArgs {
     #[arg(long, env = "COMMONFATE_MARGIN", default_value_t = 40.0)]
     pub margin: f64,
     /// Where the jaws go on a chosen hypothesis: `centroid` (the paper's) or `planned`
-    /// (both jaws off every hypothesis' mask, nearest the paper's grasp).
+    /// (near the centroid, where the jaws meet the fewest hypothesis masks).
     #[arg(long, env = "COMMONFATE_GRASP", value_enum, default_value_t = GraspKind::Centroid)]
     pub grasp: GraspKind,
     /// With `--grasp planned`: the open jaws' inner distance (arena units; default: the

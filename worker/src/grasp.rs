@@ -5,9 +5,11 @@
 //! on the object itself when it is wider than the opening at that angle, the gripper cannot
 //! close and the pick moves nothing, a failed pick that the labeler then records as
 //! background at a real object. [`GraspMode::Planned`] searches angles and small shifts
-//! around the centroid for the grasp whose two jaw footprints lie off every hypothesis'
-//! mask (the chosen one included, with room to spare in the opening), whose jaws still
-//! close across the chosen mask, and which stays closest to the paper's grasp.
+//! around the centroid for the grasp with the fewest samples of its two jaw footprints on
+//! a hypothesis' mask (the chosen one included, with room to spare in the opening), whose
+//! jaws still close across the chosen mask, and which stays closest to the paper's grasp.
+//! It sees only the masks: where a mask is smaller than its object, a jaw can still come
+//! down on the object.
 
 use std::f64::consts::{FRAC_PI_2, PI};
 
@@ -74,13 +76,16 @@ pub enum GraspMode {
 
 /// Angles tried, as steps of `PI / ANGLES` from the paper's.
 const ANGLES: i32 = 12;
-/// Shifts tried across the closing direction, in finger widths.
-const ACROSS: [f64; 5] = [0.0, -0.25, 0.25, -0.5, 0.5];
+/// Shifts tried across the closing direction (along the jaws), in half extents of the
+/// chosen mask that way: a grasp far off the object's centre along the jaws holds poorly.
+const ACROSS: [f64; 5] = [0.0, -0.15, 0.15, -0.3, 0.3];
 /// Shifts tried along the closing direction, in half openings.
 const ALONG: [f64; 5] = [0.0, -0.1, 0.1, -0.2, 0.2];
 /// Rows across a jaw that are sampled (its width) and samples along its thickness.
 const ROWS: usize = 5;
-const DEPTH: usize = 4;
+const DEPTH: usize = 6;
+/// Most points of the chosen mask read for its extents.
+const MAX_POINTS: usize = 4000;
 /// Rows of the gap between the jaws that must hold the chosen mask.
 const MIN_ROWS: usize = 3;
 
@@ -108,10 +113,13 @@ fn spaced(a: f64, b: f64, n: usize) -> impl Iterator<Item = f64> {
 /// closing angle, or `None` when the chosen mask is empty. `centroid_px` and `angle_px` are
 /// the paper's grasp (the centroid and the image closing angle), where the search starts.
 ///
-/// Every candidate (12 angles, 5 × 5 shifts) is ranked by the jaw samples that land on a
-/// mask (the chosen one, or another that is not mostly a second view of it), then by
-/// whether at least 3 of 5 rows between the jaws hold the chosen mask, then by its distance
-/// from the paper's grasp.
+/// Every candidate (12 angles; 5 shifts along the jaws, up to 0.3 of the chosen mask's half
+/// extent that way, times 5 along the closing direction, up to 0.2 of the half opening) is
+/// ranked by the jaw samples that land on a mask (the chosen one, or another that is not
+/// mostly a second view of it; 6 × 5 samples per jaw, from `fill` of the half opening out
+/// to the jaw's back), then by whether at least 3 of 5 rows between the jaws hold the
+/// chosen mask, then by its distance from the paper's grasp. The fewest jaw samples on a
+/// mask is not always none: then the least blocked candidate is taken.
 pub fn plan_grasp(
     gripper: &Gripper,
     cal: &Calibration,
@@ -142,6 +150,24 @@ pub fn plan_grasp(
 
     let centre = cal.clamp(cal.pixel_to_arena(cam, centroid_px)?, 0.0);
     let base = cal.angle_to_arena(cam, centroid_px, angle_px)?;
+    // The chosen mask on the arena (pixel centres, every n-th), for its extent along the
+    // jaws at each angle.
+    let Some([x0, y0, x1, y1]) = target.bounds() else {
+        return Ok(None);
+    };
+    let stride = (target.area() as usize).div_ceil(MAX_POINTS).max(1);
+    let mut points = Vec::new();
+    let mut n = 0usize;
+    for y in y0..y1 {
+        for x in x0..x1 {
+            if target.get(x, y) {
+                if n.is_multiple_of(stride) {
+                    points.push(cal.pixel_to_arena(cam, [f64::from(x) + 0.5, f64::from(y) + 0.5])?);
+                }
+                n += 1;
+            }
+        }
+    }
     let half = gripper.opening / 2.0;
     let hw = gripper.finger_width / 2.0;
     let mut best: Option<(f64, [f64; 2], f64)> = None;
@@ -151,11 +177,16 @@ pub fn plan_grasp(
         let turn = PI * f64::from(step) / f64::from(ANGLES);
         let angle = fold_half_turn(base + turn);
         let (d, e) = ([angle.cos(), angle.sin()], [-angle.sin(), angle.cos()]);
+        let (lo, hi) = points.iter().fold((f64::MAX, f64::MIN), |(lo, hi), q| {
+            let t = (q[0] - centre[0]) * e[0] + (q[1] - centre[1]) * e[1];
+            (lo.min(t), hi.max(t))
+        });
+        let half_len = ((hi - lo) / 2.0).max(1.0);
         for &a in &ACROSS {
             for &b in &ALONG {
                 let p = [
-                    centre[0] + a * gripper.finger_width * e[0] + b * half * d[0],
-                    centre[1] + a * gripper.finger_width * e[1] + b * half * d[1],
+                    centre[0] + a * half_len * e[0] + b * half * d[0],
+                    centre[1] + a * half_len * e[1] + b * half * d[1],
                 ];
                 let at = |s: f64, t: f64| -> Result<[f64; 2], RobotError> {
                     cal.arena_to_pixel(
@@ -182,7 +213,7 @@ pub fn plan_grasp(
                     }
                     rows += usize::from(held);
                 }
-                let shift = a.abs() / 0.5 + b.abs() / 0.2;
+                let shift = a.abs() / 0.3 + b.abs() / 0.2;
                 let cost = 100.0 * hits as f64
                     + if rows < MIN_ROWS { 50.0 } else { 0.0 }
                     + shift
@@ -302,8 +333,9 @@ mod tests {
     fn a_second_view_of_the_object_is_not_a_neighbour() {
         let g = Gripper::default();
         let bar = rect(180, 220, 142, 158);
-        // The same bar with the table around it: mostly the chosen mask again.
-        let larger = rect(150, 250, 120, 180);
+        // The same bar with the table around it, under both jaws of the paper's grasp:
+        // mostly the chosen mask again, so not in the way.
+        let larger = rect(150, 250, 95, 205);
         let c = bar.centroid().unwrap();
         let (p, a) = plan_grasp(&g, &identity_cal(), 0, &[bar, larger], 0, c, FRAC_PI_2)
             .unwrap()
