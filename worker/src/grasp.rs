@@ -231,13 +231,15 @@ pub fn plan_grasp(
 mod tests {
     use super::*;
 
-    fn identity_cal() -> Calibration {
-        Calibration::new(
-            430.0,
-            350.0,
-            &[(430, 350, [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0])],
-        )
-        .unwrap()
+    use crate::policy::tests::identity_cal;
+
+    /// The paper's grasp on a bar along x: at its centroid `c`, the jaws closing along y.
+    fn assert_centred_across_y(p: [f64; 2], a: f64, c: [f64; 2]) {
+        assert!(
+            (p[0] - c[0]).abs() < 1e-9 && (p[1] - c[1]).abs() < 1e-9,
+            "{p:?}"
+        );
+        assert!((a.abs() - FRAC_PI_2).abs() < 1e-9, "{a}");
     }
 
     fn rect(x0: u32, x1: u32, y0: u32, y1: u32) -> Mask {
@@ -274,11 +276,7 @@ mod tests {
         let (p, a) = plan_grasp(&g, &identity_cal(), 0, &[bar], 0, c, FRAC_PI_2)
             .unwrap()
             .unwrap();
-        assert!(
-            (p[0] - c[0]).abs() < 1e-9 && (p[1] - c[1]).abs() < 1e-9,
-            "{p:?}"
-        );
-        assert!((a.abs() - FRAC_PI_2).abs() < 1e-9, "{a}");
+        assert_centred_across_y(p, a, c);
     }
 
     #[test]
@@ -340,11 +338,7 @@ mod tests {
         let (p, a) = plan_grasp(&g, &identity_cal(), 0, &[bar, larger], 0, c, FRAC_PI_2)
             .unwrap()
             .unwrap();
-        assert!(
-            (p[0] - c[0]).abs() < 1e-9 && (p[1] - c[1]).abs() < 1e-9,
-            "{p:?}"
-        );
-        assert!((a.abs() - FRAC_PI_2).abs() < 1e-9, "{a}");
+        assert_centred_across_y(p, a, c);
     }
 
     #[test]

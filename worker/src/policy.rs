@@ -223,13 +223,13 @@ pub fn plan(
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use commonfate_proto::mask::Mask;
     use rand::SeedableRng;
     use rand_chacha::ChaCha8Rng;
 
-    fn identity_cal() -> Calibration {
+    pub(crate) fn identity_cal() -> Calibration {
         Calibration::new(
             430.0,
             350.0,
