@@ -33,7 +33,6 @@ use commonfate_model::train::{RunOptions, TrainConfig};
 use commonfate_sim::dataset::{DatasetSpec, write_dataset};
 use commonfate_sim::{Split, WorldConfig};
 use commonfate_worker::cli_work::GraspKind;
-use commonfate_worker::grasp::{GraspMode, Gripper};
 use indicatif::{ProgressBar, ProgressStyle};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -704,15 +703,7 @@ pub fn run(args: CurveArgs) -> anyhow::Result<()> {
         object_interval: args.object_interval,
         ..WorldConfig::default()
     };
-    let grasp = match args.grasp {
-        GraspKind::Centroid => GraspMode::Centroid,
-        GraspKind::Planned => GraspMode::Planned(Gripper {
-            opening: world.physics.gripper_opening,
-            finger_width: world.physics.finger_width,
-            jaw_thickness: world.physics.jaw_thickness,
-            ..Gripper::default()
-        }),
-    };
+    let grasp = crate::harness::grasp_mode(args.grasp, &world);
     let opts = CollectOptions {
         label,
         workers: args.workers,

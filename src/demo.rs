@@ -24,6 +24,7 @@ use crate::harness::{self, SimWorker};
 use commonfate_sim::WorldConfig;
 use commonfate_sim::dataset::{DatasetSpec, Preset, write_dataset};
 use commonfate_sim::passive::{PassiveSpec, record_passive};
+use commonfate_worker::cli_work::GraspKind;
 use indicatif::{MultiProgress, ProgressBar, ProgressStyle};
 use serde::{Deserialize, Serialize};
 
@@ -118,6 +119,11 @@ pub struct DemoArgs {
     /// in a run (0 = never: each robot keeps the 4–8 objects its world was made with).
     #[arg(long, default_value_t = 100)]
     pub object_interval: u32,
+    /// Where the robots' jaws go on a chosen hypothesis: `planned` (near the centroid,
+    /// where the jaws meet the fewest hypothesis masks; the worker's `--grasp planned`) or
+    /// `centroid` (the paper's grasp, the worker's default).
+    #[arg(long, value_enum, default_value_t = GraspKind::Planned)]
+    pub grasp: GraspKind,
     /// The default since `--pause` exists; accepted for old scripts.
     #[arg(long, hide = true, conflicts_with = "pause")]
     pub no_pause: bool,
@@ -597,6 +603,7 @@ impl Robots {
                 world: world.clone(),
                 segment: segment.clone(),
                 interactions: Some(0),
+                grasp: harness::grasp_mode(args.grasp, &world),
                 ..SimWorker::numbered(k, args.seed, args.out.join(format!("spool-{k}")))
             };
             let (url, done) = (url.to_string(), done_tx.clone());
@@ -1122,6 +1129,7 @@ fn finish(
             "policy_scales": args.policy_scales, "policy_windows": args.policy_windows,
             "background_interval": args.background_interval,
             "object_interval": args.object_interval,
+            "grasp": args.grasp.name(),
             "passive_object_interval": args.passive_object_interval,
             "update_interval": args.update_interval, "train_steps": args.train_steps,
             "train_steps_per_interaction": args.train_steps_per_interaction,

@@ -52,9 +52,11 @@ use commonfate_model::bottom_up::{self, BottomUpOptions};
 use commonfate_proto::mask::Mask;
 use commonfate_proto::wire::SegmentQuery;
 use commonfate_sim::{Split, World, WorldConfig};
+use commonfate_worker::cli_work::GraspKind;
 use commonfate_worker::client::{Client, ClientConfig, Segmentation};
+use commonfate_worker::grasp::{GraspMode, plan_grasp};
 use commonfate_worker::policy::fold_half_turn;
-use commonfate_worker::robot::Frame;
+use commonfate_worker::robot::{Calibration, Frame, rig_calibration};
 use image::RgbImage;
 use indicatif::{ProgressBar, ProgressStyle};
 use pathfinding::matrix::Matrix;
@@ -132,6 +134,12 @@ pub struct RearrangeArgs {
     /// something a robot can do; the report names the stages used.
     #[arg(long, value_enum, value_delimiter = ',')]
     pub ground_truth: Vec<Stage>,
+    /// Where the jaws go on a segment: `planned` (near its centroid, where the jaws meet
+    /// the fewest of the image's segments: the worker's `--grasp planned`) or `centroid`
+    /// (at the centroid, closing across the major axis). A retry of the same target turns
+    /// the jaws 45°, −45° and 90° from the first try's angle.
+    #[arg(long, value_enum, default_value_t = GraspKind::Planned)]
+    pub grasp: GraspKind,
 }
 
 /// A stage of the agent that `--ground-truth` can take from the sim's truth.
@@ -369,6 +377,8 @@ pub struct EpisodeConfig {
     pub max_segments: usize,
     /// Stages taken from the ground truth (see [`Stage`]).
     pub ground_truth: GroundTruth,
+    /// Where the jaws go on a segment (a grasp from the ground truth is never planned).
+    pub grasp: GraspMode,
 }
 
 /// Which stages `run_episode` takes from the ground truth.
@@ -477,6 +487,7 @@ pub fn run_episode(
     };
     let initial = world.objects_arena();
     let initial_img = world.capture(0);
+    let calibration = rig_calibration(1)?;
     let mut interactions = 0u32;
     let (mut solved_at, mut empty_picks) = (None, 0u32);
     // Moves tried per target segment: a grasp that left the object where it was is retried
@@ -561,6 +572,12 @@ pub fn run_episode(
             let s = &current[c];
             (grasp_point(&s.mask, s.centroid), s.angle)
         });
+        let planned = match (&cfg.grasp, true_grasp) {
+            (GraspMode::Planned(gripper), None) => {
+                planned_grasp(gripper, &calibration, &current, c, cfg, from, axis)?
+            }
+            _ => None,
+        };
         let to = gt
             .place
             .then(|| object_under(&target_truth, &goals[g].mask))
@@ -570,10 +587,16 @@ pub fn run_episode(
         const OFFSETS: [f64; 4] = [0.0, FRAC_PI_4, -FRAC_PI_4, FRAC_PI_2];
         let offset = OFFSETS[attempts[g] as usize % OFFSETS.len()];
         attempts[g] += 1;
-        let jaw = fold_half_turn(axis + FRAC_PI_2 + offset);
-        let a = world.camera_to_arena(0, from);
-        let b = world.camera_to_arena(0, [from[0] + 8.0 * jaw.cos(), from[1] + 8.0 * jaw.sin()]);
-        let arena_angle = (b[1] - a[1]).atan2(b[0] - a[0]);
+        let (a, arena_angle) = match planned {
+            Some((p, angle)) => (p, fold_half_turn(angle + offset)),
+            None => {
+                let jaw = fold_half_turn(axis + FRAC_PI_2 + offset);
+                let a = world.camera_to_arena(0, from);
+                let b = world
+                    .camera_to_arena(0, [from[0] + 8.0 * jaw.cos(), from[1] + 8.0 * jaw.sin()]);
+                (a, (b[1] - a[1]).atan2(b[0] - a[0]))
+            }
+        };
         world.pick(a[0], a[1], arena_angle);
         empty_picks += u32::from(world.holding().is_none());
         let p = world.camera_to_arena(0, to);
@@ -610,6 +633,40 @@ pub fn run_episode(
         },
         [initial_img, final_img, target_img],
     ))
+}
+
+/// The planned grasp on segment `c` of `current` (arena point and closing angle): the jaws
+/// kept off the image's segments that the agent would match (the first
+/// `cfg.max_segments` after suppression at `cfg.nms_iou`, on changed pixels or not), the
+/// search starting at `from` with the jaws across the segment's major axis `axis`.
+fn planned_grasp(
+    gripper: &commonfate_worker::grasp::Gripper,
+    calibration: &Calibration,
+    current: &[Segment],
+    c: usize,
+    cfg: &EpisodeConfig,
+    from: [f64; 2],
+    axis: f64,
+) -> anyhow::Result<Option<([f64; 2], f64)>> {
+    let mut shown = select_segments(current, |_| true, cfg.nms_iou, cfg.max_segments);
+    let chosen = match shown.iter().position(|&i| i == c) {
+        Some(k) => k,
+        None => {
+            shown.push(c);
+            shown.len() - 1
+        }
+    };
+    let masks: Vec<Mask> = shown.iter().map(|&i| current[i].mask.clone()).collect();
+    let closing = fold_half_turn(axis + FRAC_PI_2);
+    Ok(plan_grasp(
+        gripper,
+        calibration,
+        0,
+        &masks,
+        chosen,
+        from,
+        closing,
+    )?)
 }
 
 /// Where to grasp a mask whose centroid is `centroid`: there, or the mask pixel nearest to
@@ -674,6 +731,8 @@ pub struct MethodResult {
     pub empty_pick_share: f64,
     /// Stages taken from the ground truth (`--ground-truth`); empty for the agent itself.
     pub ground_truth: Vec<Stage>,
+    /// Where the jaws went on a segment: `planned` or `centroid` (`--grasp`).
+    pub grasp: String,
 }
 
 fn strip(images: &[RgbImage; 3]) -> RgbImage {
@@ -720,6 +779,7 @@ pub fn run(args: RearrangeArgs) -> anyhow::Result<()> {
         nms_iou: args.nms_iou,
         max_segments: args.max_segments as usize,
         ground_truth: GroundTruth::of(&args.ground_truth),
+        grasp: crate::harness::grasp_mode(args.grasp, &WorldConfig::default()),
     };
     let bar = ProgressBar::new((args.episodes * args.methods.len()) as u64);
     bar.set_style(
@@ -783,6 +843,7 @@ pub fn run(args: RearrangeArgs) -> anyhow::Result<()> {
             },
             episodes,
             ground_truth: args.ground_truth.clone(),
+            grasp: args.grasp.name().to_string(),
         });
     }
     bar.finish_and_clear();
@@ -811,12 +872,13 @@ fn markdown(args: &RearrangeArgs, results: &[MethodResult]) -> String {
         )
     };
     let mut s = format!(
-        "Rearrangement, {} episodes (seed {}), success = every object within {} px, at most {} interactions, of {} candidates per image the first {} with at least {} of their pixels changed and no IoU above {} with a better-ranked one matched{}\n\n\
+        "Rearrangement, {} episodes (seed {}), success = every object within {} px, at most {} interactions, the {} grasp, of {} candidates per image the first {} with at least {} of their pixels changed and no IoU above {} with a better-ranked one matched{}\n\n\
          | segmentation | success rate | mean interactions | empty picks | failures (cap / not moved / misplaced) |\n|---|---|---|---|---|\n",
         args.episodes,
         args.seed,
         args.tolerance,
         args.max_interactions,
+        args.grasp.name(),
         args.candidates,
         args.max_segments,
         args.min_changed,
@@ -859,6 +921,7 @@ mod tests {
             nms_iou: 0.3,
             max_segments: 15,
             ground_truth: GroundTruth::default(),
+            grasp: GraspMode::Centroid,
         }
     }
 
@@ -1119,6 +1182,62 @@ mod tests {
                 )
                 .collect())
         }
+    }
+
+    #[test]
+    fn a_planned_grasp_keeps_the_jaws_off_a_neighbouring_segment() {
+        use commonfate_worker::grasp::Gripper;
+        let cal = rig_calibration(1).unwrap();
+        let (cx, cy) = (cal.arena_width / 2.0, cal.arena_height / 2.0);
+        // A bar 20 × 60 arena units, long along y, and a block right of it where the jaws
+        // of a grasp across the bar's axis come down.
+        let bar = |p: [f64; 2]| (p[0] - cx).abs() < 10.0 && (p[1] - cy).abs() < 30.0;
+        let block = |p: [f64; 2]| (p[0] - cx - 45.0).abs() < 12.0 && (p[1] - cy).abs() < 30.0;
+        let img = RgbImage::new(commonfate_sim::IMAGE_W, commonfate_sim::IMAGE_H);
+        let segment = |inside: &dyn Fn([f64; 2]) -> bool| {
+            let m = Mask::from_fn(img.width(), img.height(), |x, y| {
+                let p = [f64::from(x) + 0.5, f64::from(y) + 0.5];
+                inside(cal.pixel_to_arena(0, p).unwrap())
+            });
+            Segment::describe(&img, m, None).unwrap()
+        };
+        // The block first: the chosen bar is not the first segment.
+        let segs = vec![segment(&block), segment(&bar)];
+        let gripper = Gripper::default();
+        let on_material = |p: [f64; 2], angle: f64| {
+            let (d, e) = ([angle.cos(), angle.sin()], [-angle.sin(), angle.cos()]);
+            let mut hits = 0;
+            for side in [-1.0, 1.0] {
+                for s in [36.0, 42.0, 48.0] {
+                    for t in [-7.0, 0.0, 7.0] {
+                        let q = [
+                            p[0] + side * s * d[0] + t * e[0],
+                            p[1] + side * s * d[1] + t * e[1],
+                        ];
+                        hits += usize::from(bar(q) || block(q));
+                    }
+                }
+            }
+            hits
+        };
+        let (from, axis) = (segs[1].centroid, segs[1].angle);
+        let centroid = cal.pixel_to_arena(0, from).unwrap();
+        let across = cal
+            .angle_to_arena(0, from, fold_half_turn(axis + FRAC_PI_2))
+            .unwrap();
+        assert!(
+            on_material(centroid, across) > 0,
+            "the centroid grasp's jaw lands on the block"
+        );
+        let (p, angle) = planned_grasp(&gripper, &cal, &segs, 1, &config(0.5, 0.3), from, axis)
+            .unwrap()
+            .expect("a plan on a non-empty mask");
+        assert_eq!(on_material(p, angle), 0, "planned at {p:?}, {angle}");
+        // Still on the bar: its point lies within the bar's extent.
+        assert!(
+            (p[0] - cx).abs() < 10.0 && (p[1] - cy).abs() < 30.0,
+            "{p:?}"
+        );
     }
 
     #[test]

@@ -383,7 +383,7 @@ pub fn write(
 table{{border-collapse:collapse}}td,th{{border:1px solid #ccc;padding:4px 8px;text-align:right}}
 img{{max-width:100%;border:1px solid #ddd;margin:6px 0}}</style></head><body>
 <h1>commonfate demo</h1>
-<p>{interactions} interactions by {workers} simulated robots in {secs:.0} s on {machine},
+<p>{interactions} interactions by {workers} simulated robots ({grasp} grasp) in {secs:.0} s on {machine},
 training on {backend};
 {pos} positive and {neg} negative labels. Every model version is evaluated on the sim
 <b>test</b> split (objects and backgrounds never seen in training) and the validation split.</p>
@@ -406,6 +406,7 @@ pixels on objects.</p>
         interactions = report.interactions,
         first = crate::demo::RANKED_FIRST,
         workers = report.args["workers"],
+        grasp = report.args["grasp"].as_str().unwrap_or("centroid"),
         secs = report.seconds,
         machine = html_escape(&report.machine),
         backend = html_escape(&report.training_backend),

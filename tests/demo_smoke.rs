@@ -84,6 +84,9 @@ fn tiny_demo_finishes_and_writes_its_report() {
     }
     let html = std::fs::read_to_string(out.join("report.html")).unwrap();
     assert!(html.contains("first 5 on background"), "{html}");
+    // The robots plan their grasps by default.
+    assert_eq!(report["args"]["grasp"], "planned", "{report}");
+    assert!(html.contains("(planned grasp)"), "{html}");
     for file in ["report.html", "ap.png", "masks.png"] {
         assert!(out.join(file).is_file(), "{file} missing");
     }

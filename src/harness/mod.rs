@@ -14,8 +14,11 @@ use std::time::Duration;
 
 use commonfate_proto::wire::SegmentQuery;
 use commonfate_sim::WorldConfig;
+use commonfate_worker::cli_work::GraspKind;
 use commonfate_worker::client::{Client, ClientConfig};
 use commonfate_worker::daemon::{Daemon, DaemonConfig};
+use commonfate_worker::grasp::{GraspMode, Gripper};
+use commonfate_worker::policy::PolicyConfig;
 use commonfate_worker::robot::SimRobot;
 use commonfate_worker::spool::Spool;
 
@@ -34,6 +37,8 @@ pub struct SimWorker {
     pub spool: PathBuf,
     /// Interactions before it stops (`Some(0)`: wait for quotas).
     pub interactions: Option<u64>,
+    /// Where its jaws go on a chosen hypothesis.
+    pub grasp: GraspMode,
 }
 
 impl SimWorker {
@@ -46,6 +51,7 @@ impl SimWorker {
             segment: SegmentQuery::default(),
             spool,
             interactions: None,
+            grasp: GraspMode::Centroid,
         }
     }
 
@@ -58,11 +64,29 @@ impl SimWorker {
         let config = DaemonConfig {
             interactions: self.interactions,
             seed: self.seed,
+            policy: PolicyConfig {
+                grasp: self.grasp,
+                ..PolicyConfig::default()
+            },
             ..DaemonConfig::default()
         };
         let mut d = Daemon::new(robot, Client::new(cc), spool, config)?;
         d.preflight(Duration::from_secs(30))?;
         Ok(d)
+    }
+}
+
+/// The grasp a `--grasp` choice names for robots in `world`: the planned grasp with the
+/// sim gripper's own opening and jaw sizes.
+pub fn grasp_mode(kind: GraspKind, world: &WorldConfig) -> GraspMode {
+    match kind {
+        GraspKind::Centroid => GraspMode::Centroid,
+        GraspKind::Planned => GraspMode::Planned(Gripper {
+            opening: world.physics.gripper_opening,
+            finger_width: world.physics.finger_width,
+            jaw_thickness: world.physics.jaw_thickness,
+            ..Gripper::default()
+        }),
     }
 }
 

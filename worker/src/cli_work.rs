@@ -40,6 +40,16 @@ pub enum GraspKind {
     Planned,
 }
 
+impl GraspKind {
+    /// Its command-line name (`centroid`, `planned`), as reports record it.
+    pub fn name(self) -> &'static str {
+        match self {
+            GraspKind::Centroid => "centroid",
+            GraspKind::Planned => "planned",
+        }
+    }
+}
+
 /// Why `--robot sim` is refused by a worker built without the `sim` feature.
 #[cfg(not(feature = "sim"))]
 const NO_SIMULATOR: &str = "this worker was built without the simulator: use --robot http \

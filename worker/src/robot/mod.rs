@@ -12,7 +12,7 @@ use std::collections::BTreeMap;
 
 pub use http::{BridgeConfig, BridgeInfo, CameraInfo, HttpRobot};
 #[cfg(feature = "sim")]
-pub use sim::SimRobot;
+pub use sim::{SimRobot, rig_calibration};
 
 pub use commonfate_proto::geometry::Homography;
 pub use commonfate_proto::png::{encode_png, save_png};

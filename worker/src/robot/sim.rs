@@ -8,6 +8,16 @@ use std::collections::BTreeMap;
 use super::{Calibration, Frame, PickFeedback, Robot, RobotError};
 use commonfate_sim::{ARENA_H, ARENA_W, IMAGE_H, IMAGE_W, PickOutcome, World, WorldConfig};
 
+/// The calibration of the simulated rig's first `cameras` cameras (its homographies).
+pub fn rig_calibration(cameras: usize) -> Result<Calibration, RobotError> {
+    let rig = commonfate_sim::camera::rig();
+    let cams: Vec<(u32, u32, [f64; 9])> = rig[..cameras.min(rig.len())]
+        .iter()
+        .map(|c| (IMAGE_W, IMAGE_H, c.arena_to_image.m))
+        .collect();
+    Calibration::new(f64::from(ARENA_W), f64::from(ARENA_H), &cams)
+}
+
 /// The simulated robot.
 #[derive(Debug)]
 pub struct SimRobot {
@@ -36,12 +46,7 @@ impl SimRobot {
                 world.num_cameras()
             )));
         }
-        let rig = commonfate_sim::camera::rig();
-        let cams: Vec<(u32, u32, [f64; 9])> = rig[..cameras]
-            .iter()
-            .map(|c| (IMAGE_W, IMAGE_H, c.arena_to_image.m))
-            .collect();
-        let calibration = Calibration::new(f64::from(ARENA_W), f64::from(ARENA_H), &cams)?;
+        let calibration = rig_calibration(cameras)?;
         Ok(SimRobot {
             id: id.into(),
             world,
