@@ -638,7 +638,9 @@ pub fn run_episode(
 /// The planned grasp on segment `c` of `current` (arena point and closing angle): the jaws
 /// kept off the image's segments that the agent would match (the first
 /// `cfg.max_segments` after suppression at `cfg.nms_iou`, on changed pixels or not), the
-/// search starting at `from` with the jaws across the segment's major axis `axis`.
+/// search starting at `from` with the jaws across the segment's major axis `axis`. Retries
+/// turn this plan (see `run_episode`): the plan is the same for the same image, and a grasp
+/// that failed once fails again.
 fn planned_grasp(
     gripper: &commonfate_worker::grasp::Gripper,
     calibration: &Calibration,
@@ -652,6 +654,9 @@ fn planned_grasp(
     let chosen = match shown.iter().position(|&i| i == c) {
         Some(k) => k,
         None => {
+            // Suppressed among all the segments: what suppressed it is another view of the
+            // same object, not a neighbour to keep the jaws off.
+            shown.retain(|&i| !overlap_exceeds(&current[i], &current[c], cfg.nms_iou));
             shown.push(c);
             shown.len() - 1
         }
@@ -731,7 +736,8 @@ pub struct MethodResult {
     pub empty_pick_share: f64,
     /// Stages taken from the ground truth (`--ground-truth`); empty for the agent itself.
     pub ground_truth: Vec<Stage>,
-    /// Where the jaws went on a segment: `planned` or `centroid` (`--grasp`).
+    /// Where the jaws went on a segment: `planned` or `centroid` (`--grasp`); with the
+    /// `grasp` stage in `ground_truth`, only where no true mask lies under the segment.
     pub grasp: String,
 }
 
@@ -872,13 +878,18 @@ fn markdown(args: &RearrangeArgs, results: &[MethodResult]) -> String {
         )
     };
     let mut s = format!(
-        "Rearrangement, {} episodes (seed {}), success = every object within {} px, at most {} interactions, the {} grasp, of {} candidates per image the first {} with at least {} of their pixels changed and no IoU above {} with a better-ranked one matched{}\n\n\
+        "Rearrangement, {} episodes (seed {}), success = every object within {} px, at most {} interactions, the {} grasp{}, of {} candidates per image the first {} with at least {} of their pixels changed and no IoU above {} with a better-ranked one matched{}\n\n\
          | segmentation | success rate | mean interactions | empty picks | failures (cap / not moved / misplaced) |\n|---|---|---|---|---|\n",
         args.episodes,
         args.seed,
         args.tolerance,
         args.max_interactions,
         args.grasp.name(),
+        if args.ground_truth.contains(&Stage::Grasp) {
+            " (the true mask's centroid where a true mask lies under the segment)"
+        } else {
+            ""
+        },
         args.candidates,
         args.max_segments,
         args.min_changed,
@@ -1201,8 +1212,9 @@ mod tests {
             });
             Segment::describe(&img, m, None).unwrap()
         };
-        // The block first: the chosen bar is not the first segment.
-        let segs = vec![segment(&block), segment(&bar)];
+        // The block first, and again (suppressed): the chosen bar, segment 2, is the second
+        // mask the planner sees.
+        let segs = vec![segment(&block), segment(&block), segment(&bar)];
         let gripper = Gripper::default();
         let on_material = |p: [f64; 2], angle: f64| {
             let (d, e) = ([angle.cos(), angle.sin()], [-angle.sin(), angle.cos()]);
@@ -1220,7 +1232,7 @@ mod tests {
             }
             hits
         };
-        let (from, axis) = (segs[1].centroid, segs[1].angle);
+        let (from, axis) = (segs[2].centroid, segs[2].angle);
         let centroid = cal.pixel_to_arena(0, from).unwrap();
         let across = cal
             .angle_to_arena(0, from, fold_half_turn(axis + FRAC_PI_2))
@@ -1229,7 +1241,7 @@ mod tests {
             on_material(centroid, across) > 0,
             "the centroid grasp's jaw lands on the block"
         );
-        let (p, angle) = planned_grasp(&gripper, &cal, &segs, 1, &config(0.5, 0.3), from, axis)
+        let (p, angle) = planned_grasp(&gripper, &cal, &segs, 2, &config(0.5, 0.3), from, axis)
             .unwrap()
             .expect("a plan on a non-empty mask");
         assert_eq!(on_material(p, angle), 0, "planned at {p:?}, {angle}");
