@@ -54,7 +54,7 @@ use commonfate_proto::wire::SegmentQuery;
 use commonfate_sim::{Split, World, WorldConfig};
 use commonfate_worker::cli_work::GraspKind;
 use commonfate_worker::client::{Client, ClientConfig, Segmentation};
-use commonfate_worker::grasp::{GraspMode, plan_grasp};
+use commonfate_worker::grasp::{GraspMode, Gripper, plan_grasp};
 use commonfate_worker::policy::fold_half_turn;
 use commonfate_worker::robot::{Calibration, Frame, rig_calibration};
 use image::RgbImage;
@@ -642,7 +642,7 @@ pub fn run_episode(
 /// turn this plan (see `run_episode`): the plan is the same for the same image, and a grasp
 /// that failed once fails again.
 fn planned_grasp(
-    gripper: &commonfate_worker::grasp::Gripper,
+    gripper: &Gripper,
     calibration: &Calibration,
     current: &[Segment],
     c: usize,
@@ -1197,7 +1197,6 @@ mod tests {
 
     #[test]
     fn a_planned_grasp_keeps_the_jaws_off_a_neighbouring_segment() {
-        use commonfate_worker::grasp::Gripper;
         let cal = rig_calibration(1).unwrap();
         let (cx, cy) = (cal.arena_width / 2.0, cal.arena_height / 2.0);
         // A bar 20 × 60 arena units, long along y, and a block right of it where the jaws
