@@ -18,6 +18,7 @@ use commonfate_model::runtime::RuntimeOptions;
 use commonfate_proto::coco::{CocoDataset, CocoResult};
 use commonfate_proto::wire::SegmentQuery;
 use commonfate_server::config::ServerConfig;
+use commonfate_server::scheduler::RunLength;
 use commonfate_server::startup::InProcessServer;
 
 use crate::harness::{self, SimWorker};
@@ -71,6 +72,19 @@ pub struct DemoArgs {
     /// validation AP but not test AP (docs/results.md).
     #[arg(long, default_value_t = 0.0, value_parser = commonfate_server::config::non_negative_rate)]
     pub train_steps_per_interaction: f64,
+    /// Training steps of the last retraining, once the robots are done: it has the cores to
+    /// itself, and the steps beside the robots are what the demo is short of (retraining the
+    /// same version 1600 steps instead of 400 raised test AP@0.3 by about 0.1, see
+    /// docs/results.md). Fewer when --minutes would run out first, but never fewer than a
+    /// regular retraining's.
+    #[arg(long, default_value_t = 1600)]
+    pub last_steps: usize,
+    /// The demo's time budget in minutes, from its start: the last retraining trains fewer
+    /// than --last-steps when at the pace of the retraining before it they would not end a
+    /// minute before the budget is up (0 = no budget). A slow machine may still take longer:
+    /// only the last retraining is cut, and never below --train-steps.
+    #[arg(long, default_value_t = 15.0, value_parser = commonfate_server::config::non_negative_rate)]
+    pub minutes: f64,
     /// Share of each retraining's positives drawn from the passive pretraining pairs (the
     /// server's --replay-coco / --replay-share; 0 = none, the robots' labels only). Needs
     /// --passive > 0.
@@ -1069,19 +1083,38 @@ fn drive_robots(
             std::thread::sleep(Duration::from_millis(300));
         }
         if target >= args.interactions && args.update_interval > 0 {
-            // The robots are done: one last run on the interactions that came after the last
-            // one (fewer than --update-interval), so the last version has seen them all.
+            // The robots are done: one last, longer run on everything, the interactions that
+            // came after the last run (fewer than --update-interval) among them, so the last
+            // version has seen them all.
             let upto = rt.block_on(store.last_trained_upto())?;
             let (pending, _) = rt.block_on(store.labelled_interactions_after(upto))?;
-            if pending > 0 {
+            let regular = commonfate_server::scheduler::run_steps(
+                args.train_steps,
+                args.train_steps_per_interaction,
+                pending,
+            );
+            let pace = rt.block_on(last_pace(store))?;
+            let length = last_run_length(
+                args.last_steps,
+                regular,
+                args.minutes,
+                ctx.started.elapsed().as_secs_f64(),
+                pace,
+            );
+            if pending > 0 || length.steps > regular {
+                let within = match length.max_seconds {
+                    Some(t) => format!(" within {t:.0} s (--minutes {})", args.minutes),
+                    None => String::new(),
+                };
                 crate::progress::say(
                     &ui.status,
                     format!(
-                        "last retraining, on the {pending} interactions since the last run; latest {}",
+                        "last retraining, {} steps{within} on all interactions ({pending} since the last run); latest {}",
+                        length.steps,
                         evals.latest()
                     ),
                 );
-                let outcome = rt.block_on(server.scheduler.flush())?;
+                let outcome = rt.block_on(server.scheduler.flush_with(length))?;
                 if let commonfate_server::scheduler::StepOutcome::Ran { state, .. } = outcome
                     && state == commonfate_server::store::RunState::Failed
                 {
@@ -1132,6 +1165,7 @@ fn finish(
             "grasp": args.grasp.name(),
             "passive_object_interval": args.passive_object_interval,
             "update_interval": args.update_interval, "train_steps": args.train_steps,
+            "last_steps": args.last_steps, "minutes": args.minutes,
             "train_steps_per_interaction": args.train_steps_per_interaction,
             "replay_share": args.replay_share,
             "loss": args.loss, "passive_loss": args.passive_loss, "preset": args.preset, "test_images": args.test_images,
@@ -1186,6 +1220,58 @@ fn print_summary(args: &DemoArgs, report: &DemoReport) {
 /// No training run in progress, and either fewer than `interval` labelled interactions
 /// waiting or no positive label at all (the scheduler trains on positives only, so it
 /// would never start and the pending count would never fall).
+/// Time the demo keeps after its last retraining for evaluating what is not yet evaluated
+/// and writing the report (about 12 s for one version alone on the 2-core machine, twice
+/// that when the version before it is still waiting).
+const AFTER_LAST_RUN: f64 = 60.0;
+
+/// The length of the demo's last retraining: `last` steps (`--last-steps`) within the time
+/// left of the `minutes` budget, keeping [`AFTER_LAST_RUN`] and the loading time `pace.0`
+/// of the run before it. When not even `regular` steps (what a retraining beside the robots
+/// trains, or `last` if fewer) fit at that run's `pace.1` seconds per step, exactly those
+/// steps without a budget. `minutes` 0 or no run before it: `last` steps, no budget.
+fn last_run_length(
+    last: usize,
+    regular: usize,
+    minutes: f64,
+    elapsed: f64,
+    pace: Option<(f64, f64)>,
+) -> RunLength {
+    let Some((load, per_step)) = pace.filter(|_| minutes > 0.0) else {
+        return RunLength {
+            steps: last,
+            max_seconds: None,
+        };
+    };
+    let left = minutes * 60.0 - elapsed - AFTER_LAST_RUN - load;
+    let floor = regular.min(last);
+    if left <= 0.0 || left < floor as f64 * per_step {
+        return RunLength {
+            steps: floor,
+            max_seconds: None,
+        };
+    }
+    RunLength {
+        steps: last,
+        max_seconds: Some(left),
+    }
+}
+
+/// The latest finished training run's load seconds and seconds per step, if any.
+async fn last_pace(store: &commonfate_server::store::Store) -> anyhow::Result<Option<(f64, f64)>> {
+    let runs = store.list_training_runs(5).await?;
+    Ok(runs.iter().find_map(|r| {
+        let m = &r.metrics;
+        let steps = m.get("steps_trained")?.as_f64()?;
+        let train = m.get("train_seconds")?.as_f64()?;
+        let load = m
+            .get("load_seconds")
+            .and_then(|v| v.as_f64())
+            .unwrap_or(0.0);
+        (steps > 0.0).then(|| (load, train / steps))
+    }))
+}
+
 fn training_settled(
     rt: &tokio::runtime::Runtime,
     store: &commonfate_server::store::Store,
@@ -1227,6 +1313,47 @@ mod tests {
             thread_schedule_policy().unwrap(),
             idle,
             "the caller keeps its own"
+        );
+    }
+
+    #[test]
+    fn the_last_retraining_fits_the_time_budget() {
+        use super::{AFTER_LAST_RUN, RunLength, last_run_length};
+        let run = |steps, max_seconds| RunLength { steps, max_seconds };
+        assert_eq!(AFTER_LAST_RUN, 60.0);
+        // 15 minutes, 500 s gone, 10 s of loading: 330 s for up to 1600 steps.
+        assert_eq!(
+            last_run_length(1600, 400, 15.0, 500.0, Some((10.0, 0.2))),
+            run(1600, Some(330.0))
+        );
+        // 760 s gone: 70 s, less than the 400 × 0.2 s a regular retraining needs at that
+        // pace: exactly its 400 steps, no budget.
+        assert_eq!(
+            last_run_length(1600, 400, 15.0, 760.0, Some((10.0, 0.2))),
+            run(400, None)
+        );
+        assert_eq!(
+            last_run_length(1600, 400, 15.0, 1000.0, Some((10.0, 0.2))),
+            run(400, None)
+        );
+        // 750 s gone: 80 s, just enough for 400 steps at 0.2 s: the budget.
+        assert_eq!(
+            last_run_length(1600, 400, 15.0, 750.0, Some((10.0, 0.2))),
+            run(1600, Some(80.0))
+        );
+        // --last-steps below a regular run's is what runs when time is short.
+        assert_eq!(
+            last_run_length(100, 400, 15.0, 1000.0, Some((10.0, 0.2))),
+            run(100, None)
+        );
+        // No budget (--minutes 0) or no run to take the pace from: --last-steps.
+        assert_eq!(
+            last_run_length(1600, 400, 0.0, 1000.0, Some((10.0, 0.2))),
+            run(1600, None)
+        );
+        assert_eq!(
+            last_run_length(1600, 400, 15.0, 1000.0, None),
+            run(1600, None)
         );
     }
 }

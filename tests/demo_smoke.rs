@@ -21,6 +21,8 @@ fn tiny_demo_finishes_and_writes_its_report() {
             "6",
             "--passive-steps",
             "3",
+            "--last-steps",
+            "5",
         ])
         .args([
             "--preset",
@@ -81,6 +83,14 @@ fn tiny_demo_finishes_and_writes_its_report() {
             let share = split[key].as_f64().unwrap_or(-1.0);
             assert!((0.0..=1.0).contains(&share), "{key} {share} in {split}");
         }
+    }
+    // The last retraining, once the robots are done, trains --last-steps (the demo's
+    // 15-minute budget is ample here), not --train-steps; newest run first.
+    assert_eq!(report["args"]["last_steps"], 5, "{report}");
+    if let Some(last) = report["training"].as_array().and_then(|r| r.first()) {
+        assert_eq!(last["steps"], 5, "{report}");
+        assert_eq!(last["metrics"]["steps_trained"], 5, "{report}");
+        assert_eq!(last["upto_interaction"], 8, "{report}");
     }
     let html = std::fs::read_to_string(out.join("report.html")).unwrap();
     assert!(html.contains("first 5 on background"), "{html}");

@@ -82,6 +82,17 @@ pub fn run_steps(steps: usize, per_interaction: f64, pending: i64) -> usize {
     }
 }
 
+/// The length of a run its caller sets ([`Scheduler::flush_with`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RunLength {
+    /// Training steps.
+    pub steps: usize,
+    /// Seconds the training itself (after loading the examples) may take: it stops when
+    /// they are spent, even before `steps`, and its learning-rate schedule runs on whichever
+    /// of the two is further along ([`TrainConfig::max_seconds`]). `None`: `steps` alone.
+    pub max_seconds: Option<f64>,
+}
+
 /// The scheduler. Cheap to clone.
 #[derive(Debug, Clone)]
 pub struct Scheduler {
@@ -226,7 +237,7 @@ impl Scheduler {
     /// since the last (successful or rejected) run, and none is in progress.
     pub async fn step(&self) -> anyhow::Result<StepOutcome> {
         let interval = self.config.update_interval;
-        self.step_if(|pending| interval > 0 && pending >= interval)
+        self.step_if(|pending| interval > 0 && pending >= interval, None)
             .await
     }
 
@@ -234,10 +245,23 @@ impl Scheduler {
     /// one), unless a run is in progress: for when no more interactions are coming, such as
     /// the end of a demo, so that the last version has seen them all.
     pub async fn flush(&self) -> anyhow::Result<StepOutcome> {
-        self.step_if(|pending| pending > 0).await
+        self.step_if(|pending| pending > 0, None).await
     }
 
-    async fn step_if(&self, due: impl Fn(u64) -> bool) -> anyhow::Result<StepOutcome> {
+    /// A last run of the caller's `length` (instead of the steps of `--train-steps` and
+    /// `--train-steps-per-interaction`) on every labelled interaction so far, unless a run is
+    /// in progress: such as the demo's once its robots are done and the run has the cores to
+    /// itself. It runs even when no interaction arrived since the last run: the active
+    /// version then trains longer on what it has seen.
+    pub async fn flush_with(&self, length: RunLength) -> anyhow::Result<StepOutcome> {
+        self.step_if(|_| true, Some(length)).await
+    }
+
+    async fn step_if(
+        &self,
+        due: impl Fn(u64) -> bool,
+        length: Option<RunLength>,
+    ) -> anyhow::Result<StepOutcome> {
         let last = self.store.last_trained_upto().await?;
         let (pending, upto) = self.store.labelled_interactions_after(last).await?;
         if !due(pending.max(0) as u64) {
@@ -246,12 +270,17 @@ impl Scheduler {
         if self.busy.swap(true, Ordering::SeqCst) {
             return Ok(StepOutcome::NotDue { pending });
         }
-        let result = self.run(upto, pending).await;
+        let result = self.run(upto, pending, length).await;
         self.busy.store(false, Ordering::SeqCst);
         result
     }
 
-    async fn run(&self, upto: i64, pending: i64) -> anyhow::Result<StepOutcome> {
+    async fn run(
+        &self,
+        upto: i64,
+        pending: i64,
+        length: Option<RunLength>,
+    ) -> anyhow::Result<StepOutcome> {
         let (mut rows, mut backgrounds): (Vec<_>, Vec<_>) = self
             .store
             .list_examples(&ExampleFilter::default())
@@ -285,11 +314,14 @@ impl Scheduler {
         }
         .filter(|d| d.join(files::WEIGHTS).is_file());
         let parent_id = init_dir.as_ref().and(active.as_ref()).map(|v| v.id);
-        let steps = run_steps(
-            self.config.train_steps,
-            self.config.train_steps_per_interaction,
-            pending,
-        );
+        let RunLength { steps, max_seconds } = length.unwrap_or_else(|| RunLength {
+            steps: run_steps(
+                self.config.train_steps,
+                self.config.train_steps_per_interaction,
+                pending,
+            ),
+            max_seconds: None,
+        });
         let loss = self.config.train_loss.clone();
         let run_id = self
             .store
@@ -309,7 +341,16 @@ impl Scheduler {
             .join("training")
             .join(format!("run-{run_id}"));
         let outcome = self
-            .train_register(run_id, &rows, steps, &work, init_dir, parent_id, upto, seen)
+            .train_register(
+                run_id,
+                &rows,
+                RunLength { steps, max_seconds },
+                &work,
+                init_dir,
+                parent_id,
+                upto,
+                seen,
+            )
             .await;
         let _ = std::fs::remove_dir_all(&work);
         match outcome {
@@ -355,7 +396,7 @@ impl Scheduler {
         &self,
         run_id: i64,
         rows: &[crate::store::ExampleRow],
-        steps: usize,
+        length: RunLength,
         work: &Path,
         init_dir: Option<PathBuf>,
         parent_id: Option<i64>,
@@ -438,7 +479,8 @@ impl Scheduler {
         );
         let net_cfg = NetConfig::preset(&self.config.train_preset)?;
         let cfg = TrainConfig {
-            steps,
+            steps: length.steps,
+            max_seconds: length.max_seconds,
             batch: self.config.train_batch,
             loss: MaskLoss::from_name(&self.config.train_loss)?,
             seed: run_id as u64,
@@ -461,6 +503,7 @@ impl Scheduler {
             "load_seconds": load_seconds,
             "train_seconds": report.seconds,
             "steps_trained": last.map(|e| e.step),
+            "time_budget_seconds": length.max_seconds,
             "loss": last.map(|e| e.loss),
             "score_loss": last.and_then(|e| e.score_loss),
             "mask_loss": last.and_then(|e| e.mask_loss),

@@ -797,6 +797,44 @@ async fn a_run_trains_more_steps_when_more_interactions_wait() {
     let v2 = app.state.store.get_model_version(2).await.unwrap().unwrap();
     assert_eq!(v2.interactions_seen, Some(7));
     assert_eq!(s.flush().await.unwrap(), StepOutcome::NotDue { pending: 0 });
+
+    // A flush with its own step count trains that many, not --train-steps (2) or the
+    // per-interaction count (1 waiting × 1.5 → 2).
+    upload_synth(&app, 8..9).await;
+    let five = crate::scheduler::RunLength {
+        steps: 5,
+        max_seconds: None,
+    };
+    let StepOutcome::Ran { version, .. } = s.flush_with(five).await.unwrap() else {
+        panic!("a flush with interactions waiting runs")
+    };
+    assert_eq!(version.as_deref(), Some("v3"));
+    let (_, b, _) = app.get("/training").await;
+    let t: Value = serde_json::from_slice(&b).unwrap();
+    assert_eq!(t["runs"][0]["steps"], 5, "{t}");
+    assert_eq!(t["runs"][0]["metrics"]["steps_trained"], 5, "{t}");
+    // With nothing waiting it still runs: the active version trains on what it has seen.
+    let four = crate::scheduler::RunLength {
+        steps: 4,
+        max_seconds: Some(600.0),
+    };
+    let StepOutcome::Ran { version, .. } = s.flush_with(four).await.unwrap() else {
+        panic!("a flush with its own steps runs on what is there")
+    };
+    assert_eq!(version.as_deref(), Some("v4"));
+    let (_, b, _) = app.get("/training").await;
+    let t: Value = serde_json::from_slice(&b).unwrap();
+    assert_eq!(t["runs"][0]["steps"], 4, "{t}");
+    assert_eq!(t["runs"][0]["parent"], "v3", "{t}");
+    assert_eq!(
+        t["runs"][0]["metrics"]["steps_trained"], 4,
+        "the budget is ample: {t}"
+    );
+    assert_eq!(t["runs"][0]["metrics"]["time_budget_seconds"], 600.0, "{t}");
+    assert_eq!(
+        t["runs"][0]["upto_interaction"],
+        t["runs"][1]["upto_interaction"]
+    );
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
