@@ -75,14 +75,14 @@ pub struct DemoArgs {
     /// Training steps of the last retraining, once the robots are done: it has the cores to
     /// itself, and the steps beside the robots are what the demo is short of (retraining the
     /// same version 1600 steps instead of 400 raised test AP@0.3 by about 0.1, see
-    /// docs/results.md). Fewer when --minutes would run out first, but never fewer than a
-    /// regular retraining's.
+    /// docs/results.md). Fewer when --minutes runs out first (see there).
     #[arg(long, default_value_t = 1600)]
     pub last_steps: usize,
-    /// The demo's time budget in minutes, from its start: the last retraining trains fewer
-    /// than --last-steps when at the pace of the retraining before it they would not end a
-    /// minute before the budget is up (0 = no budget). A slow machine may still take longer:
-    /// only the last retraining is cut, and never below --train-steps.
+    /// The demo's time budget in minutes, from its start: the last retraining stops before
+    /// --last-steps when the budget, less a minute for the evaluation, is spent; when not
+    /// even --train-steps would fit at the pace of the run before it, it trains exactly
+    /// those (0 = no budget). A slow machine may still take longer: only the last
+    /// retraining is cut.
     #[arg(long, default_value_t = 15.0, value_parser = commonfate_server::config::non_negative_rate)]
     pub minutes: f64,
     /// Share of each retraining's positives drawn from the passive pretraining pairs (the
@@ -1217,9 +1217,6 @@ fn print_summary(args: &DemoArgs, report: &DemoReport) {
     eprintln!("report: {}", args.out.join("report.html").display());
 }
 
-/// No training run in progress, and either fewer than `interval` labelled interactions
-/// waiting or no positive label at all (the scheduler trains on positives only, so it
-/// would never start and the pending count would never fall).
 /// Time the demo keeps after its last retraining for evaluating what is not yet evaluated
 /// and writing the report (about 12 s for one version alone on the 2-core machine, twice
 /// that when the version before it is still waiting).
@@ -1272,6 +1269,9 @@ async fn last_pace(store: &commonfate_server::store::Store) -> anyhow::Result<Op
     }))
 }
 
+/// No training run in progress, and either fewer than `interval` labelled interactions
+/// waiting or no positive label at all (the scheduler trains on positives only, so it
+/// would never start and the pending count would never fall).
 fn training_settled(
     rt: &tokio::runtime::Runtime,
     store: &commonfate_server::store::Store,
