@@ -1319,41 +1319,31 @@ mod tests {
     #[test]
     fn the_last_retraining_fits_the_time_budget() {
         use super::{AFTER_LAST_RUN, RunLength, last_run_length};
-        let run = |steps, max_seconds| RunLength { steps, max_seconds };
         assert_eq!(AFTER_LAST_RUN, 60.0);
-        // 15 minutes, 500 s gone, 10 s of loading: 330 s for up to 1600 steps.
-        assert_eq!(
-            last_run_length(1600, 400, 15.0, 500.0, Some((10.0, 0.2))),
-            run(1600, Some(330.0))
-        );
-        // 760 s gone: 70 s, less than the 400 × 0.2 s a regular retraining needs at that
-        // pace: exactly its 400 steps, no budget.
-        assert_eq!(
-            last_run_length(1600, 400, 15.0, 760.0, Some((10.0, 0.2))),
-            run(400, None)
-        );
-        assert_eq!(
-            last_run_length(1600, 400, 15.0, 1000.0, Some((10.0, 0.2))),
-            run(400, None)
-        );
-        // 750 s gone: 80 s, just enough for 400 steps at 0.2 s: the budget.
-        assert_eq!(
-            last_run_length(1600, 400, 15.0, 750.0, Some((10.0, 0.2))),
-            run(1600, Some(80.0))
-        );
-        // --last-steps below a regular run's is what runs when time is short.
-        assert_eq!(
-            last_run_length(100, 400, 15.0, 1000.0, Some((10.0, 0.2))),
-            run(100, None)
-        );
-        // No budget (--minutes 0) or no run to take the pace from: --last-steps.
-        assert_eq!(
-            last_run_length(1600, 400, 0.0, 1000.0, Some((10.0, 0.2))),
-            run(1600, None)
-        );
-        assert_eq!(
-            last_run_length(1600, 400, 15.0, 1000.0, None),
-            run(1600, None)
-        );
+        // 10 s of loading and 0.2 s per step in the run before, unless said otherwise.
+        let pace = Some((10.0, 0.2));
+        // (--last-steps, a regular run's steps, --minutes, seconds gone, pace) → length.
+        let cases = [
+            // 15 minutes, 500 s gone: 330 s for up to 1600 steps.
+            ((1600, 400, 15.0, 500.0, pace), (1600, Some(330.0))),
+            // 760 s gone: 70 s, less than the 400 × 0.2 s a regular retraining needs at
+            // that pace: exactly its 400 steps, no budget; the same past the budget.
+            ((1600, 400, 15.0, 760.0, pace), (400, None)),
+            ((1600, 400, 15.0, 1000.0, pace), (400, None)),
+            // 750 s gone: 80 s, just enough for 400 steps at 0.2 s: the budget.
+            ((1600, 400, 15.0, 750.0, pace), (1600, Some(80.0))),
+            // --last-steps below a regular run's is what runs when time is short.
+            ((100, 400, 15.0, 1000.0, pace), (100, None)),
+            // No budget (--minutes 0) or no run to take the pace from: --last-steps.
+            ((1600, 400, 0.0, 1000.0, pace), (1600, None)),
+            ((1600, 400, 15.0, 1000.0, None), (1600, None)),
+        ];
+        for ((last, regular, minutes, elapsed, pace), (steps, max_seconds)) in cases {
+            assert_eq!(
+                last_run_length(last, regular, minutes, elapsed, pace),
+                RunLength { steps, max_seconds },
+                "--last-steps {last}, regular {regular}, --minutes {minutes}, {elapsed} s gone, pace {pace:?}"
+            );
+        }
     }
 }

@@ -314,7 +314,7 @@ impl Scheduler {
         }
         .filter(|d| d.join(files::WEIGHTS).is_file());
         let parent_id = init_dir.as_ref().and(active.as_ref()).map(|v| v.id);
-        let RunLength { steps, max_seconds } = length.unwrap_or_else(|| RunLength {
+        let length = length.unwrap_or_else(|| RunLength {
             steps: run_steps(
                 self.config.train_steps,
                 self.config.train_steps_per_interaction,
@@ -330,7 +330,7 @@ impl Scheduler {
                 upto_interaction: upto,
                 examples: rows.len() as i64,
                 positives: (rows.len() - n_backgrounds) as i64,
-                steps: steps as i64,
+                steps: length.steps as i64,
                 loss: loss.clone(),
             })
             .await?;
@@ -342,14 +342,7 @@ impl Scheduler {
             .join(format!("run-{run_id}"));
         let outcome = self
             .train_register(
-                run_id,
-                &rows,
-                RunLength { steps, max_seconds },
-                &work,
-                init_dir,
-                parent_id,
-                upto,
-                seen,
+                run_id, &rows, length, &work, init_dir, parent_id, upto, seen,
             )
             .await;
         let _ = std::fs::remove_dir_all(&work);

@@ -668,6 +668,12 @@ async fn segment_matches_eval_predictions_on_sim_test_images() {
     );
 }
 
+/// `GET /training`'s body.
+async fn training(app: &TestApp) -> Value {
+    let (_, b, _) = app.get("/training").await;
+    serde_json::from_slice(&b).unwrap()
+}
+
 async fn upload_synth(app: &TestApp, seeds: std::ops::Range<u64>) {
     for seed in seeds {
         let s = crate::synth::SynthInteraction::generate(seed, 2, 160, 120);
@@ -780,8 +786,7 @@ async fn a_run_trains_more_steps_when_more_interactions_wait() {
         panic!("a run was due")
     };
     assert_eq!(version.as_deref(), Some("v1"));
-    let (_, b, _) = app.get("/training").await;
-    let t: Value = serde_json::from_slice(&b).unwrap();
+    let t = training(&app).await;
     // 5 waiting × 1.5 = 7.5, rounded up; more than --train-steps' 2.
     assert_eq!(t["runs"][0]["steps"], 8, "{t}");
     // The optimizer ran them: the training log's last step, not only the run's record.
@@ -809,8 +814,7 @@ async fn a_run_trains_more_steps_when_more_interactions_wait() {
         panic!("a flush with interactions waiting runs")
     };
     assert_eq!(version.as_deref(), Some("v3"));
-    let (_, b, _) = app.get("/training").await;
-    let t: Value = serde_json::from_slice(&b).unwrap();
+    let t = training(&app).await;
     assert_eq!(t["runs"][0]["steps"], 5, "{t}");
     assert_eq!(t["runs"][0]["metrics"]["steps_trained"], 5, "{t}");
     // With nothing waiting it still runs: the active version trains on what it has seen.
@@ -822,8 +826,7 @@ async fn a_run_trains_more_steps_when_more_interactions_wait() {
         panic!("a flush with its own steps runs on what is there")
     };
     assert_eq!(version.as_deref(), Some("v4"));
-    let (_, b, _) = app.get("/training").await;
-    let t: Value = serde_json::from_slice(&b).unwrap();
+    let t = training(&app).await;
     assert_eq!(t["runs"][0]["steps"], 4, "{t}");
     assert_eq!(t["runs"][0]["parent"], "v3", "{t}");
     assert_eq!(
@@ -900,8 +903,7 @@ async fn step_fails_registering_nothing(app: &TestApp, message: &str) {
         panic!("a run was due")
     };
     assert_eq!((state, version), (RunState::Failed, None));
-    let (_, b, _) = app.get("/training").await;
-    let t: Value = serde_json::from_slice(&b).unwrap();
+    let t = training(app).await;
     assert!(
         t["runs"][0]["message"].as_str().unwrap().contains(message),
         "{t}"
