@@ -587,19 +587,18 @@ pub fn run_episode(
         const OFFSETS: [f64; 4] = [0.0, FRAC_PI_4, -FRAC_PI_4, FRAC_PI_2];
         let offset = OFFSETS[attempts[g] as usize % OFFSETS.len()];
         attempts[g] += 1;
+        // Pixels and image angles reach the arena through the robot's calibration, as the
+        // worker's policy and planner map them.
         let (a, arena_angle) = match planned {
             Some((p, angle)) => (p, fold_half_turn(angle + offset)),
-            None => {
-                let jaw = fold_half_turn(axis + FRAC_PI_2 + offset);
-                let a = world.camera_to_arena(0, from);
-                let b = world
-                    .camera_to_arena(0, [from[0] + 8.0 * jaw.cos(), from[1] + 8.0 * jaw.sin()]);
-                (a, (b[1] - a[1]).atan2(b[0] - a[0]))
-            }
+            None => (
+                calibration.pixel_to_arena(0, from)?,
+                calibration.angle_to_arena(0, from, fold_half_turn(axis + FRAC_PI_2 + offset))?,
+            ),
         };
         world.pick(a[0], a[1], arena_angle);
         empty_picks += u32::from(world.holding().is_none());
-        let p = world.camera_to_arena(0, to);
+        let p = calibration.pixel_to_arena(0, to)?;
         world.place(p[0], p[1]);
         interactions += 1;
         if solved_at.is_none() && in_place(world, target, cfg.tolerance).0 {
