@@ -87,11 +87,11 @@ fn tiny_demo_finishes_and_writes_its_report() {
     // The last retraining, once the robots are done, trains --last-steps (the demo's
     // 15-minute budget is ample here), not --train-steps; newest run first.
     assert_eq!(report["args"]["last_steps"], 5, "{report}");
-    if let Some(last) = report["training"].as_array().and_then(|r| r.first()) {
-        assert_eq!(last["steps"], 5, "{report}");
-        assert_eq!(last["metrics"]["steps_trained"], 5, "{report}");
-        assert_eq!(last["upto_interaction"], 8, "{report}");
-    }
+    let last = &report["training"][0];
+    assert!(last.is_object(), "a last retraining ran: {report}");
+    assert_eq!(last["steps"], 5, "{report}");
+    assert_eq!(last["metrics"]["steps_trained"], 5, "{report}");
+    assert_eq!(last["upto_interaction"], 8, "{report}");
     let html = std::fs::read_to_string(out.join("report.html")).unwrap();
     assert!(html.contains("first 5 on background"), "{html}");
     // The robots plan their grasps by default.
