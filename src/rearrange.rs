@@ -38,7 +38,9 @@
 //! object under the chosen segment, across its true major axis), `place` (place at the
 //! true target centre of the object under the target segment) and `match` (pair current
 //! and target segments by the object under each, and move a pair only while that object is
-//! out of place). "The object under a segment" is the one whose true mask has the highest
+//! out of place), or only the second half of that, `in-place` (the agent's own pairing,
+//! a pair moved only while the object under its current segment is out of place, whatever
+//! the segments' centroids say). "The object under a segment" is the one whose true mask has the highest
 //! IoU with it, at least [`GT_MIN_IOU`]. The segments themselves still come from the
 //! segmenter: what no segment covers is still never moved.
 
@@ -130,7 +132,8 @@ pub struct RearrangeArgs {
     #[arg(long)]
     pub stability_weight: Option<f64>,
     /// Stages taken from the sim's ground truth instead of the segments, comma separated
-    /// (grasp, place, match): an ablation showing which stage limits a segmenter. Not
+    /// (grasp, place, match, in-place: `match`'s test of which objects are out of place
+    /// alone): an ablation showing which stage limits a segmenter. Not
     /// something a robot can do; the report names the stages used.
     #[arg(long, value_enum, value_delimiter = ',')]
     pub ground_truth: Vec<Stage>,
@@ -152,6 +155,9 @@ pub enum Stage {
     Place,
     /// Pair segments by the object under them; move only objects out of place.
     Match,
+    /// Keep the agent's pairing, but move a pair only while the object under its current
+    /// segment is out of place (instead of the centroids' test).
+    InPlace,
 }
 
 /// Smallest IoU between a segment and a true mask for `--ground-truth` to take that object
@@ -390,6 +396,8 @@ pub struct GroundTruth {
     pub place: bool,
     /// See [`Stage::Match`].
     pub matching: bool,
+    /// See [`Stage::InPlace`] (implied by `matching`).
+    pub in_place: bool,
 }
 
 impl GroundTruth {
@@ -399,6 +407,7 @@ impl GroundTruth {
             grasp: stages.contains(&Stage::Grasp),
             place: stages.contains(&Stage::Place),
             matching: stages.contains(&Stage::Match),
+            in_place: stages.contains(&Stage::InPlace) || stages.contains(&Stage::Match),
         }
     }
 }
@@ -504,14 +513,14 @@ pub fn run_episode(
         };
         let cur_idx = select_segments(&current, live, cfg.nms_iou, cfg.max_segments);
         let goal_idx = select_segments(&goals, live, cfg.nms_iou, cfg.max_segments);
-        let truth = if gt.grasp || gt.matching {
+        let truth = if gt.grasp || gt.in_place {
             world.ground_truth(0)
         } else {
             Vec::new()
         };
-        // With `match` from the ground truth: the objects under the segments, and the ones
-        // out of place.
-        let (cur_obj, goal_obj, misplaced) = if gt.matching {
+        // With `match` or `in-place` from the ground truth: the objects under the segments,
+        // and the ones out of place.
+        let (cur_obj, goal_obj, misplaced) = if gt.in_place {
             let under = |t: &[(u32, Mask)], s: &Segment| object_under(t, &s.mask).map(|o| o.0);
             (
                 current.iter().map(|s| under(&truth, s)).collect(),
@@ -544,11 +553,14 @@ pub fn run_episode(
             .into_iter()
             .map(|(c, g)| (cur_idx[c], goal_idx[g]))
             .filter(|&(c, g)| {
-                if gt.matching {
-                    cur_obj[c].is_some_and(|id| misplaced.contains(&id))
-                } else {
-                    dist(current[c].centroid, goals[g].centroid) > cfg.tolerance
-                }
+                let true_object = gt.in_place.then(|| cur_obj[c]);
+                still_to_move(
+                    true_object,
+                    &misplaced,
+                    current[c].centroid,
+                    goals[g].centroid,
+                    cfg.tolerance,
+                )
             })
             .collect();
         // Best-matched first among the least-tried (the sort is stable).
@@ -632,6 +644,23 @@ pub fn run_episode(
         },
         [initial_img, final_img, target_img],
     ))
+}
+
+/// Whether a matched pair is still to be moved. The agent's test: its current and target
+/// segments' centroids lie more than `tol` px apart. With the in-place test from the ground
+/// truth, `true_object` is `Some(object under the current segment)`, and the pair is moved
+/// exactly when that is an object among `misplaced` (a segment on no object never is).
+fn still_to_move(
+    true_object: Option<Option<u32>>,
+    misplaced: &[u32],
+    current: [f64; 2],
+    goal: [f64; 2],
+    tol: f64,
+) -> bool {
+    match true_object {
+        Some(id) => id.is_some_and(|id| misplaced.contains(&id)),
+        None => dist(current, goal) > tol,
+    }
 }
 
 /// The planned grasp on segment `c` of `current` (arena point and closing angle): the jaws
@@ -1262,6 +1291,55 @@ mod tests {
         // IoU 2/38 ≈ 0.05 with object 9, below GT_MIN_IOU: nothing is under it.
         assert_eq!(object_under(&truth, &square(48, 20)).map(|o| o.0), None);
         assert_eq!(object_under(&truth, &square(70, 20)).map(|o| o.0), None);
+    }
+
+    #[test]
+    fn the_in_place_test_from_the_truth_ignores_the_centroids() {
+        let (near, far) = (([10.0, 10.0], [12.0, 10.0]), ([10.0, 10.0], [90.0, 10.0]));
+        // The agent's test: centroids more than 15 px apart.
+        assert!(!still_to_move(None, &[], near.0, near.1, 15.0));
+        assert!(still_to_move(None, &[], far.0, far.1, 15.0));
+        // From the truth: an out-of-place object is moved however close the centroids, an
+        // object in place or a segment on no object never is, however far.
+        assert!(still_to_move(Some(Some(7)), &[7], near.0, near.1, 15.0));
+        assert!(!still_to_move(Some(Some(7)), &[3], far.0, far.1, 15.0));
+        assert!(!still_to_move(Some(None), &[3, 7], far.0, far.1, 15.0));
+    }
+
+    #[test]
+    fn in_place_from_the_truth_is_part_of_match_and_solves_easy_episodes() {
+        assert!(GroundTruth::of(&[Stage::Match]).in_place);
+        let only = GroundTruth::of(&[Stage::InPlace]);
+        assert!(only.in_place && !only.matching && !only.grasp && !only.place);
+        // With whole masks the truth's in-place test agrees with the agent's: the oracle
+        // still solves the episodes it solves without it, and stops once they are solved.
+        let mut cfg = config(0.5, 0.3);
+        cfg.ground_truth = only;
+        let (mut solved, mut solved_plain) = (0, 0);
+        for i in 0..3 {
+            let (mut world, target, _) = episode_worlds(5, i);
+            let (ep, _) = run_episode(&mut Oracle, &mut world, &target, &cfg).unwrap();
+            if ep.success {
+                solved += 1;
+                assert_eq!(ep.solved_at, Some(ep.interactions), "episode {i} went on");
+            }
+            let (mut world, target, _) = episode_worlds(5, i);
+            let plain = config(0.5, 0.3);
+            solved_plain += usize::from(
+                run_episode(&mut Oracle, &mut world, &target, &plain)
+                    .unwrap()
+                    .0
+                    .success,
+            );
+        }
+        assert!(
+            solved >= 2,
+            "the oracle solved {solved}/3 with in-place from the truth"
+        );
+        assert!(
+            solved >= solved_plain,
+            "{solved}/3 against {solved_plain}/3 without"
+        );
     }
 
     #[test]
