@@ -1312,7 +1312,7 @@ mod tests {
         let only = GroundTruth::of(&[Stage::InPlace]);
         assert!(only.in_place && !only.matching && !only.grasp && !only.place);
         // With whole masks the truth's in-place test agrees with the agent's: the oracle
-        // still solves the episodes it solves without it, and stops once they are solved.
+        // solves as many episodes as without it, and stops once they are solved.
         let mut cfg = config(0.5, 0.3);
         cfg.ground_truth = only;
         let (mut solved, mut solved_plain) = (0, 0);
@@ -1339,6 +1339,56 @@ mod tests {
         assert!(
             solved >= solved_plain,
             "{solved}/3 against {solved_plain}/3 without"
+        );
+    }
+
+    /// Whole true masks on its first image (the target), left halves after that: the
+    /// current segments' centroids lie a quarter of an object's width off the target
+    /// segments', in place or not.
+    struct WholeThenHalf(bool);
+
+    impl Segmenter for WholeThenHalf {
+        fn segment(&mut self, img: &RgbImage, world: &World) -> anyhow::Result<Vec<Segment>> {
+            if std::mem::replace(&mut self.0, true) {
+                HalfOracle.segment(img, world)
+            } else {
+                Oracle.segment(img, world)
+            }
+        }
+    }
+
+    #[test]
+    fn with_the_truths_in_place_test_an_episode_stops_when_it_is_solved() {
+        // Off-centre current segments keep the agent's centroid test saying "move" after the
+        // goal is reached; the truth's test stops exactly there.
+        let mut truth = config(0.5, 0.3);
+        truth.ground_truth = GroundTruth::of(&[Stage::InPlace]);
+        let plain = config(0.5, 0.3);
+        let (mut went_on, mut solved) = (0, 0);
+        for i in 0..6 {
+            let (mut world, target, _) = episode_worlds(11, i);
+            let (ep, _) =
+                run_episode(&mut WholeThenHalf(false), &mut world, &target, &plain).unwrap();
+            went_on += usize::from(ep.solved_at.is_some_and(|k| k < ep.interactions));
+            let (mut world, target, _) = episode_worlds(11, i);
+            let (ep, _) =
+                run_episode(&mut WholeThenHalf(false), &mut world, &target, &truth).unwrap();
+            if let Some(k) = ep.solved_at {
+                solved += 1;
+                assert_eq!(
+                    k, ep.interactions,
+                    "episode {i} went on after it was solved"
+                );
+                assert!(ep.success, "episode {i} was solved and then undone");
+            }
+        }
+        assert!(
+            went_on > 0,
+            "the agent's own test never went on after a solved goal"
+        );
+        assert!(
+            solved > 0,
+            "no episode was solved with the truth's in-place test"
         );
     }
 
