@@ -40,8 +40,8 @@
 //! and target segments by the object under each, and move a pair only while that object is
 //! out of place), or only the second half of that, `in-place` (the agent's own pairing,
 //! a pair moved only while the object under its current segment is out of place, whatever
-//! the segments' centroids say). "The object under a segment" is the one whose true mask has the highest
-//! IoU with it, at least [`GT_MIN_IOU`]. The segments themselves still come from the
+//! the segments' centroids say). "The object under a segment" is the one whose true mask
+//! has the highest IoU with it, at least [`GT_MIN_IOU`]. The segments themselves still come from the
 //! segmenter: what no segment covers is still never moved.
 
 use std::path::PathBuf;
@@ -423,6 +423,11 @@ fn object_under<'a>(truth: &'a [(u32, Mask)], mask: &Mask) -> Option<&'a (u32, M
         .map(|(_, t)| t)
 }
 
+/// The id of the object under `seg` among `truth` (see [`object_under`]).
+fn object_id_under(truth: &[(u32, Mask)], seg: &Segment) -> Option<u32> {
+    object_under(truth, &seg.mask).map(|o| o.0)
+}
+
 /// The indices of the segments to match, in `segs`' order: of those `live` accepts, each
 /// one whose mask IoU with an already kept one exceeds `nms_iou` is dropped (greedy
 /// suppression in the segmenter's score order), and at most `cap` are kept.
@@ -496,6 +501,16 @@ pub fn run_episode(
     };
     let initial = world.objects_arena();
     let initial_img = world.capture(0);
+    // With `match` from the ground truth: the objects under the goal segments (fixed for
+    // the episode).
+    let goal_obj: Vec<Option<u32>> = if gt.matching {
+        goals
+            .iter()
+            .map(|s| object_id_under(&target_truth, s))
+            .collect()
+    } else {
+        Vec::new()
+    };
     let calibration = rig_calibration(1)?;
     let mut interactions = 0u32;
     let (mut solved_at, mut empty_picks) = (None, 0u32);
@@ -518,17 +533,15 @@ pub fn run_episode(
         } else {
             Vec::new()
         };
-        // With `match` or `in-place` from the ground truth: the objects under the segments,
-        // and the ones out of place.
-        let (cur_obj, goal_obj, misplaced) = if gt.in_place {
-            let under = |t: &[(u32, Mask)], s: &Segment| object_under(t, &s.mask).map(|o| o.0);
+        // With `match` or `in-place` from the ground truth: the objects under the current
+        // segments, and the ones out of place.
+        let (cur_obj, misplaced) = if gt.in_place {
             (
-                current.iter().map(|s| under(&truth, s)).collect(),
-                goals.iter().map(|s| under(&target_truth, s)).collect(),
+                current.iter().map(|s| object_id_under(&truth, s)).collect(),
                 in_place(world, target, cfg.tolerance).1,
             )
         } else {
-            (Vec::new(), Vec::new(), Vec::new())
+            (Vec::new(), Vec::new())
         };
         let cost: Vec<Vec<f64>> = cur_idx
             .iter()
@@ -1315,6 +1328,7 @@ mod tests {
         // solves as many episodes as without it, and stops once they are solved.
         let mut cfg = config(0.5, 0.3);
         cfg.ground_truth = only;
+        let plain = config(0.5, 0.3);
         let (mut solved, mut solved_plain) = (0, 0);
         for i in 0..3 {
             let (mut world, target, _) = episode_worlds(5, i);
@@ -1324,7 +1338,6 @@ mod tests {
                 assert_eq!(ep.solved_at, Some(ep.interactions), "episode {i} went on");
             }
             let (mut world, target, _) = episode_worlds(5, i);
-            let plain = config(0.5, 0.3);
             solved_plain += usize::from(
                 run_episode(&mut Oracle, &mut world, &target, &plain)
                     .unwrap()
